@@ -1,0 +1,1 @@
+"""The driving proxy on highway-env: scenarios, routes, sensors, expert, episodes (no models here)."""
