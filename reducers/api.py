@@ -110,7 +110,8 @@ class Reducer(nn.Module):
         keeps_count:   False only for the identity reducer (output = all T*N tokens)
 
     Geometry kwargs accepted by every reducer (learned ones size their parameters with them):
-        dim (D), frames (T), tokens_per_frame (N), text_dim (width of ctx.text_embeds).
+        dim (D), frames (T), tokens_per_frame (N), text_dim (width of ctx.text_embeds),
+        key_dim (width of ctx.keys, for MAC counts).
     """
 
     id: ClassVar[str] = ""
@@ -128,6 +129,7 @@ class Reducer(nn.Module):
         frames: int = 30,
         tokens_per_frame: int = 100,
         text_dim: int | None = None,
+        key_dim: int | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(budget, int) or isinstance(budget, bool) or budget < 1:
@@ -137,6 +139,8 @@ class Reducer(nn.Module):
         self.frames = frames
         self.tokens_per_frame = tokens_per_frame
         self.text_dim = dim if text_dim is None else text_dim
+        # Width of ctx.keys; only cost counts use it (None: assume D, an upper bound).
+        self.key_dim = key_dim
 
     # ------------------------------------------------------------------ public API
     def reduce(self, tokens: Tensor, ctx: Context) -> Tensor:
