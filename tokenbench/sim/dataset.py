@@ -21,6 +21,8 @@ and one metadata entry "meta": a JSON object with at least
 `manifest.json`:
     {"format": "tokenbench-episodes", "version": 1, "config": {...}, "config_hash": "...",
      "episodes": [{"id", "file", "track", "route", "seed", "steps", "sha256"}, ...]}
+    (`tokenbench collect` adds "traffic_seed", "ds" and "termination" to each entry, and to the episode
+    meta "traffic_seed", "agent", "instruction_info" (kind / misleading / notice per text) and "result".)
 
 Every reader checks what it reads and raises `DatasetError` naming the file, so a corrupted shard is
 a clear error, never a silent wrong shape.
@@ -104,10 +106,14 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+atomic_write_bytes = _atomic_write_bytes  # public name for other writers (results records)
 
 
 def _sha256(path: Path) -> str:
@@ -159,6 +165,7 @@ def write_episode(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any
     try:
         save_file({k: np.ascontiguousarray(arrays[k]) for k in EPISODE_ARRAYS}, tmp,
                   metadata={"meta": json.dumps(meta)})
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; episodes are data for everyone
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -1,0 +1,103 @@
+"""Expert data collection into the dataset.py format, resumable and config-checked.
+
+Episode i of a collection drives route i mod R of the track (R routes, file order) with seed offset
+`seed + i // R`, so repeated cycles over the routes get distinct traffic. The expert drives with
+collection noise (`noise.py`); the recorded waypoints are the expert's labels.
+
+Resumability: the manifest is rewritten atomically after every finished episode (episode file first,
+then the manifest), so a run killed at any point loses at most the episode in progress; a restart
+skips every episode already in the manifest and never rewrites its file. The collection config is
+hashed into the manifest; the same directory with a different config is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from . import dataset
+from .episode import run_route
+from .expert import ExpertPolicy
+from .noise import NoiseConfig
+from .spec import POLICY_HZ, SENSORS, SIM_HZ, WAYPOINT_DT, WAYPOINTS
+from .tracks import load_track, track_file
+
+
+class CollectionConfigError(ValueError):
+    """The output directory holds a collection made with a different config."""
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    track: str
+    seed: int = 0
+    noise: float = 0.02
+
+    def to_dict(self) -> dict[str, Any]:
+        routes_sha = hashlib.sha256(track_file(self.track).read_bytes()).hexdigest()[:16]
+        return {"track": self.track, "seed": self.seed, "noise": self.noise, "agent": "expert",
+                "routes_sha256": routes_sha, "format_version": dataset.VERSION,
+                "sim_hz": SIM_HZ, "policy_hz": POLICY_HZ, "waypoints": WAYPOINTS, "waypoint_dt": WAYPOINT_DT,
+                "rgb_shape": list(SENSORS.rgb_shape), "bev_shape": list(SENSORS.bev_shape)}
+
+
+def episode_plan(config: CollectConfig, episodes: int) -> list[tuple[str, Any, int]]:
+    """(episode id, route, seed offset) for episodes 0..episodes-1."""
+    routes = load_track(config.track)
+    plan = []
+    for i in range(episodes):
+        route = routes[i % len(routes)]
+        offset = config.seed + i // len(routes)
+        plan.append((f"{config.track}-{i:05d}-{route.id}-s{offset}", route, offset))
+    return plan
+
+
+def open_manifest(out: Path, config: CollectConfig) -> dataset.Manifest:
+    cfg = config.to_dict()
+    digest = dataset.config_hash(cfg)
+    manifest = dataset.read_manifest(out)
+    if manifest.episodes or manifest.config_hash:
+        if manifest.config_hash != digest:
+            diff = {k: (manifest.config.get(k), cfg.get(k)) for k in sorted(set(cfg) | set(manifest.config))
+                    if manifest.config.get(k) != cfg.get(k)}
+            raise CollectionConfigError(
+                f"{out / 'manifest.json'}: this directory holds a collection made with another config "
+                f"(hash {manifest.config_hash}, this run {digest}; differing (theirs, ours): {diff}). "
+                "Use another --out directory.")
+        for entry in manifest.episodes:
+            path = out / entry["file"]
+            if not path.is_file():
+                raise dataset.DatasetError(f"{path}: listed in the manifest but missing")
+    manifest.config, manifest.config_hash = cfg, digest
+    return manifest
+
+
+def collect(out: Path, config: CollectConfig, episodes: int, progress: bool = True) -> dataset.Manifest:
+    """Collect until the directory holds `episodes` episodes of this config; returns the manifest."""
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    out = Path(out)
+    manifest = open_manifest(out, config)
+    done = manifest.ids()
+    todo = [(eid, route, offset) for eid, route, offset in episode_plan(config, episodes) if eid not in done]
+    noise = NoiseConfig(probability=config.noise)
+    bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"collect {config.track}", unit="ep",
+               disable=not progress)
+    for eid, route, offset in todo:
+        result, episode = run_route(route, ExpertPolicy(), seed_offset=offset, record=True, noise=noise)
+        meta = {**episode.meta, "id": eid, "collection": manifest.config_hash}
+        rel = f"episodes/{eid}.safetensors"
+        sha = dataset.write_episode(out / rel, episode.arrays, meta)
+        manifest.episodes.append({"id": eid, "file": rel, "track": route.track, "route": route.id,
+                                  "seed": offset, "traffic_seed": result.traffic_seed,
+                                  "steps": int(episode.steps), "sha256": sha, "ds": result.ds,
+                                  "termination": result.termination})
+        dataset.write_manifest(manifest)
+        bar.update(1)
+        bar.set_postfix(ds=f"{result.ds:.0f}")
+    bar.close()
+    return manifest
