@@ -21,12 +21,12 @@ The RNG is seeded from the episode's traffic seed, so an episode's texts are det
 
 from __future__ import annotations
 
+import tomllib
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-import tomllib
 
 BANK_FILE = Path(__file__).parent / "routes" / "instructions.toml"
 BANK_VERSION = 1

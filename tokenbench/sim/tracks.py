@@ -25,12 +25,11 @@ first instruction must be at 0 m. Any problem raises `TrackError` naming the fil
 
 from __future__ import annotations
 
+import tomllib
 from collections.abc import Iterable
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
-
-import tomllib
 
 from .instructions import load_bank
 from .route import InstructionEvent, Route
