@@ -191,8 +191,10 @@ class ImportancePredictor(nn.Module):
             self.frame_pos = nn.Parameter(torch.randn(cfg.frames, cfg.dim) * 0.02)
             self.token_pos = nn.Parameter(torch.randn(cfg.tokens_per_frame, cfg.dim) * 0.02)
             self.blocks = nn.ModuleList(WindowAttentionBlock(cfg) for _ in range(cfg.depth))
-            self.final_norm = nn.LayerNorm(cfg.dim)
-            self.score = nn.Linear(cfg.dim, 1)
+            # No offsets before the score (as eq. 8's s = W5 U): a constant shift never changes the per-frame
+            # top-K, and under the l1 score loss its gradient is only the sign balance of the residuals.
+            self.final_norm = nn.LayerNorm(cfg.dim, bias=False)
+            self.score = nn.Linear(cfg.dim, 1, bias=False)
 
     def forward(self, z_tilde: Tensor) -> Tensor:
         cfg = self.cfg
@@ -249,7 +251,7 @@ def predictor_parameters(kind: PredictorKind, window: bool, T: int, N: int, D: i
         per_block = (w * n * 2 * w * n + 2 * w * n * n) + 4 * D * D + 2 * D  # W1, W2, W3, W4, LN(6)
         return depth * per_block + (depth - 1) * 2 * D + D  # LN(1) of blocks 2..L, W5
     per_block = (4 * D * D + 4 * D) + (2 * ffn_ratio * D * D + ffn_ratio * D + D) + 4 * D
-    return depth * per_block + (T + N) * D + 2 * D + D + 1
+    return depth * per_block + (T + N) * D + D + D  # positions, final LN scale, W5 (no biases)
 
 
 def _median_latency_ms(module: nn.Module, x: Tensor, warmup: int, iters: int) -> float:
