@@ -1,0 +1,32 @@
+"""Fixtures of the `tokenbench run` tests (helpers live in runhelpers.py)."""
+
+import sys
+from pathlib import Path
+
+import pytest
+
+# `.venv/bin/pytest` puts tests/ on sys.path, where tests/reducers/ would shadow the real `reducers`
+# package as a namespace package; the checkout's root goes first so that `import reducers` is the library.
+_REPO = str(Path(__file__).resolve().parents[2])
+if _REPO not in sys.path:
+    sys.path.insert(0, _REPO)
+
+from runhelpers import FAKE, FAKE_KNOBS  # noqa: E402
+
+
+@pytest.fixture
+def fake(monkeypatch):
+    """Select the test-double evaluator for in-process CLI calls (and the workers they start)."""
+    monkeypatch.setenv("TOKENBENCH_TEST_EVALUATOR", FAKE)
+    for knob in FAKE_KNOBS:
+        monkeypatch.delenv(knob, raising=False)
+    return monkeypatch
+
+
+@pytest.fixture(scope="session")
+def ray_instance():
+    """One local Ray instance (2 CPUs) for every Ray test of the session, started and stopped here."""
+    ray = pytest.importorskip("ray", reason="the optional ray extra is not installed")
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
+    yield ray
+    ray.shutdown()

@@ -1,0 +1,100 @@
+"""The real path end to end on the smoke profile: tokenbench.train (smoke weights, trained if missing),
+tokenbench.agent, tokenbench.sim, tokenbench.metrics and tokenbench.cost, through `tokenbench run`.
+
+Two runs with the same seed give identical driving metrics (cost columns aside), so does the same grid
+on Ray actors, the declared reducer GFLOPs reach the CSV exactly, and the kept-token picture is drawn
+from the model.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import pytest
+from runhelpers import SMOKE, cli, driving_view, read_csv
+
+ARGS = [*SMOKE, "--reducers", "all,random,storm", "--budget", "20", "--tracks", "tiny", "--runs", "1",
+        "--routes-per-track", "1", "--workers", "0"]
+
+
+def _real_pieces_missing() -> str:
+    try:
+        from tokenbench.sim.tracks import load_track
+
+        load_track("tiny")
+        import tokenbench.agent  # noqa: F401
+        import tokenbench.train  # noqa: F401
+    except Exception as err:  # noqa: BLE001 - any missing piece skips, naming it
+        return f"the real pieces are not all available yet: {type(err).__name__}: {err}"
+    return ""
+
+
+pytestmark = pytest.mark.skipif(bool(_real_pieces_missing()), reason=_real_pieces_missing() or "ok")
+
+
+@pytest.fixture(scope="module")
+def smoke_home(tmp_path_factory):
+    """Smoke weights: reuse TOKENBENCH_HOME when set (a warm cache), else train into a fresh one."""
+    return os.environ.get("TOKENBENCH_HOME") or str(tmp_path_factory.mktemp("tokenbench_home"))
+
+
+@pytest.fixture(scope="module")
+def first_run(smoke_home, tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    mp.setenv("TOKENBENCH_HOME", smoke_home)
+    mp.delenv("TOKENBENCH_TEST_EVALUATOR", raising=False)
+    out = tmp_path_factory.mktemp("real") / "run"
+    rc = cli("run", *ARGS, "--out", out)
+    yield rc, out, mp
+    mp.undo()
+
+
+def test_real_smoke_run_end_to_end(first_run):
+    rc, out, _ = first_run
+    assert rc == 0, (out / "cells.jsonl").read_text() if (out / "cells.jsonl").exists() else "no cells"
+    rows = read_csv(out / "results.csv")
+    assert [r["reducer"] for r in rows] == ["all", "random", "storm"]
+    for r in rows:
+        assert r["status"] == "ok" and r["cost_status"] == "ok", r
+        assert 0 <= float(r["ds"]) <= 100 and 0 <= float(r["is"]) <= 1
+        assert float(r["tflops"]) > 0 and float(r["fps"]) > 0 and int(r["steps"]) > 0
+    assert {r["visual_tokens"] for r in rows} == {"200", "20"}  # smoke: T*N = 2*100, budget 20
+    assert "Table III" in (out / "report.md").read_text()
+    assert (out / "plots" / "kept_tokens.png").exists(), (out / "plots").iterdir()
+
+
+def test_reducer_gflops_in_the_csv_are_the_declared_macs(first_run):
+    import reducers
+    from tokenbench.profiles import get_profile
+
+    _, out, _ = first_run
+    p = get_profile("smoke")
+    storm = next(r for r in read_csv(out / "results.csv") if r["reducer"] == "storm")
+    storm_reducer = reducers.create("storm", budget=20, dim=p.dim, frames=p.frames,
+                                    tokens_per_frame=p.tokens_per_frame, text_dim=p.llm.hidden)
+    macs = storm_reducer.macs(p.frames, p.tokens_per_frame, p.dim)
+    assert float(storm["reducer_gflops"]) == pytest.approx(macs / 1e9, rel=1e-12)
+
+
+def _closed_loop_again(out, to):
+    """A copy of a finished run without its cell log: rerunning it drives every cell again (the
+    measured costs and the kept-token picture are kept, so only the closed loop is repeated)."""
+    shutil.copytree(out, to)
+    (to / "cells.jsonl").unlink()
+    return to
+
+
+def test_same_seed_gives_identical_driving_metrics(first_run, tmp_path):
+    _, out, _ = first_run
+    again = _closed_loop_again(out, tmp_path / "again")
+    assert cli("run", *ARGS, "--out", again) == 0
+    assert driving_view(read_csv(again / "results.csv")) == driving_view(read_csv(out / "results.csv"))
+
+
+@pytest.mark.ray
+def test_ray_executor_gives_the_serial_driving_metrics(first_run, ray_instance, tmp_path):
+    _, out, _ = first_run
+    on_ray = _closed_loop_again(out, tmp_path / "ray")
+    assert cli("run", *ARGS, "--executor", "ray", "--workers", "1", "--out", on_ray) == 0
+    assert driving_view(read_csv(on_ray / "results.csv")) == driving_view(read_csv(out / "results.csv"))

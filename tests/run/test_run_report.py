@@ -1,0 +1,72 @@
+"""report.md from a CSV alone (tests/run/fixtures/results.csv, a labelled fixture of test-double rows)."""
+
+from __future__ import annotations
+
+import shutil
+import statistics
+
+import pytest
+from runhelpers import HERE, cli, read_csv
+
+from tokenbench.run import paper_tables
+from tokenbench.run.plots import current_frame_cells, pareto_front
+
+FIXTURE = HERE / "fixtures" / "results.csv"
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("fixture_run")
+    shutil.copy(FIXTURE, run_dir / "results.csv")
+    assert cli("report", run_dir) == 0
+    return run_dir, (run_dir / "report.md").read_text()
+
+
+def test_every_paper_table_is_mirrored(report):
+    _, text = report
+    for heading in ("## Table I", "## Table II", "## Table III", "## Table IV", "## Table V",
+                    "## Budget sweep", "## Infractions per km", "## Provenance"):
+        assert heading in text, heading
+    assert paper_tables.SOURCE in text
+    assert "| paper DS |" in text and "paper TFLOPs (LLaVA-7B / TinyLLaVA)" in text
+    assert "tokenbench run --reducers all,qformer,storm" in text  # the command that produced the numbers
+    assert "fixture-not-a-result" in text  # provenance shows the fixture for what it is
+
+
+def test_table3_entry_is_mean_and_std_over_runs(report):
+    _, text = report
+    rows = [r for r in read_csv(FIXTURE) if r["reducer"] == "tome" and r["budget"] == "120"
+            and r["track"] == "long"]
+    ds = [float(r["ds"]) for r in rows]
+    assert len(ds) == 3
+    expected = f"{statistics.mean(ds):.1f} ± {statistics.stdev(ds):.1f}"
+    line = next(line for line in text.splitlines() if line.startswith("| `tome` | 120 |"))
+    assert expected in line
+    assert "28.4 ± 1.3" in line  # the paper's ToMe DS (Table III) sits beside it
+
+
+def test_reference_row_stands_in_at_every_budget(report):
+    _, text = report
+    table1 = text.split("## Table I ")[1].split("## Table II")[0]
+    total = {r["visual_tokens"] for r in read_csv(FIXTURE) if r["reducer"] == "all"}
+    assert len(total) == 1 and f"| `all` | {total.pop()} |" in table1  # T*N tokens, one budget only
+
+
+def test_plots_are_written(report):
+    run_dir, text = report
+    for name in ("pareto.png", "budget_sweep.png"):
+        assert (run_dir / "plots" / name).stat().st_size > 1000
+        assert f"(plots/{name})" in text
+
+
+def test_pareto_front_and_token_cells():
+    front = pareto_front([(1.0, 10.0), (2.0, 5.0), (2.0, 30.0), (4.0, 20.0), (8.0, 40.0)])
+    assert front == [(1.0, 10.0), (2.0, 30.0), (8.0, 40.0)]
+    # T=2 frames of a 10x10 grid: indices 100..199 are the current frame
+    assert current_frame_cells([5, 100, 123, 199, -1], T=2, N=100, grid=(10, 10)) == [(0, 0), (2, 3), (9, 9)]
+
+
+def test_bad_csv_is_a_clear_error(tmp_path, capsys):
+    (tmp_path / "results.csv").write_text("cell_id,reducer\nx,y\n")
+    assert cli("report", tmp_path) == 2
+    assert "columns do not match the results schema" in capsys.readouterr().err

@@ -1,0 +1,202 @@
+"""The evaluation grid: `RunConfig` (what a run is) and `Cell` (one unit of closed-loop work).
+
+A run evaluates every cell of
+
+    reducers x budgets x tracks x runs
+
+in closed loop. Run r of a cell drives the track's routes with traffic seed `seed + r` (SToRM, §IV-A2,
+reports means over three runs). A reducer that keeps every token (`keeps_count = False`, the all-token
+reference) gets one budget only, the profile's total token count T*N: its output does not depend on the
+budget, so a sweep would only repeat the same work.
+
+`RunConfig.identity()` is everything that changes a cell's numbers (grid, profile, protocol, seeds, device,
+route subset, cost thread count, evaluator); its hash is stored in DIR/config.json, and an output
+directory holding another identity's results is refused. How the work is executed (`--workers`,
+`--executor`, `--address`) is not part of it: local and Ray give the same numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+TRACKS: tuple[str, ...] = ("tiny", "short", "long")  # LangAuto-Tiny/-Short/-Long stand-ins (tokenbench.sim)
+PROTOCOLS: tuple[str, ...] = ("finetune", "plug")
+DEVICES: tuple[str, ...] = ("cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class GridDefaults:
+    """What `tokenbench run` evaluates when --tracks / --runs / --routes-per-track are not given."""
+
+    tracks: tuple[str, ...]
+    runs: int
+    routes_per_track: int | None  # None = every route
+
+
+# Sized so that `tokenbench run --reducers all --budget 120` stays a bounded amount of work on a 2-core
+# CPU: smoke <= 2 minutes, default <= 15 minutes with the shipped weights (see docs/run.md "Defaults").
+# The paper's default track is LangAuto-Long (SToRM §IV-A1) and it reports means over three runs.
+PROFILE_DEFAULTS: dict[str, GridDefaults] = {
+    "smoke": GridDefaults(tracks=("tiny",), runs=1, routes_per_track=2),
+    "default": GridDefaults(tracks=("long",), runs=3, routes_per_track=2),
+    "paper": GridDefaults(tracks=("long", "short", "tiny"), runs=3, routes_per_track=None),
+}
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that defines the numbers of a run. Build with `make_config` (validated by the command)."""
+
+    reducers: tuple[str, ...]
+    budgets: tuple[int, ...]
+    tracks: tuple[str, ...]
+    runs: int
+    seed: int
+    profile: str
+    protocol: str
+    device: str
+    routes_per_track: int | None  # None = every route of the track
+    cost_threads: int
+    evaluator: str  # "tokenbench" (the real pieces) or a "file.py:Class" test double
+    # total tokens T*N of the profile: the budget given to reducers that keep every token
+    total_tokens: int
+    # reducer id -> True if it keeps every token (identity reducer); decided once, by the driver
+    keeps_all: dict[str, bool] = field(default_factory=dict)
+
+    def identity(self) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        data["reducers"] = list(self.reducers)
+        data["budgets"] = list(self.budgets)
+        data["tracks"] = list(self.tracks)
+        data["keeps_all"] = dict(sorted(self.keeps_all.items()))
+        return data
+
+    def config_hash(self) -> str:
+        return config_hash(self.identity())
+
+    def cells(self) -> list[Cell]:
+        return grid_cells(self)
+
+    def cost_keys(self) -> list[tuple[str, int]]:
+        """The (reducer, budget) pairs whose cost is measured, in grid order."""
+        seen: list[tuple[str, int]] = []
+        for cell in self.cells():
+            key = (cell.reducer, cell.budget)
+            if key not in seen:
+                seen.append(key)
+        return seen
+
+    @classmethod
+    def from_identity(cls, data: dict[str, Any]) -> RunConfig:
+        return cls(
+            reducers=tuple(data["reducers"]), budgets=tuple(int(b) for b in data["budgets"]),
+            tracks=tuple(data["tracks"]), runs=int(data["runs"]), seed=int(data["seed"]),
+            profile=data["profile"], protocol=data["protocol"], device=data["device"],
+            routes_per_track=None if data["routes_per_track"] is None else int(data["routes_per_track"]),
+            cost_threads=int(data["cost_threads"]), evaluator=data["evaluator"],
+            total_tokens=int(data["total_tokens"]), keeps_all=dict(data.get("keeps_all", {})),
+        )
+
+
+@dataclass(frozen=True, order=True)
+class Cell:
+    """One (reducer, budget, track, run): a closed-loop pass over the track's routes."""
+
+    reducer: str
+    budget: int
+    track: str
+    run: int
+    traffic_seed: int
+
+    @property
+    def cell_id(self) -> str:
+        return cell_id(self.reducer, self.budget, self.track, self.run)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Cell:
+        return cls(reducer=data["reducer"], budget=int(data["budget"]), track=data["track"],
+                   run=int(data["run"]), traffic_seed=int(data["traffic_seed"]))
+
+
+def defaults_markdown() -> str:
+    """PROFILE_DEFAULTS as a markdown table (rendered into docs/run.md)."""
+    lines = ["| profile | tracks | runs | routes per track |", "|---|---|---|---|"]
+    for name, d in PROFILE_DEFAULTS.items():
+        routes = "all" if d.routes_per_track is None else f"first {d.routes_per_track}"
+        lines.append(f"| `{name}` | {', '.join(d.tracks)} | {d.runs} | {routes} |")
+    return "\n".join(lines) + "\n"
+
+
+def cell_id(reducer: str, budget: int, track: str, run: int) -> str:
+    """Stable, human-readable id, e.g. "storm@120/long/run0" (reducer ids contain no '@' or '/')."""
+    return f"{reducer}@{budget}/{track}/run{run}"
+
+
+def cost_id(reducer: str, budget: int) -> str:
+    return f"{reducer}@{budget}"
+
+
+def cell_budgets(config: RunConfig, reducer: str) -> tuple[int, ...]:
+    """The budgets a reducer is evaluated at: the sweep, or T*N alone for a keep-everything reducer."""
+    if config.keeps_all.get(reducer, False):
+        return (config.total_tokens,)
+    return config.budgets
+
+
+def grid_cells(config: RunConfig) -> list[Cell]:
+    """Every cell, in a fixed order: reducer, budget, track, run (the order of the arguments)."""
+    return [
+        Cell(reducer=r, budget=b, track=t, run=k, traffic_seed=config.seed + k)
+        for r in config.reducers
+        for b in cell_budgets(config, r)
+        for t in config.tracks
+        for k in range(config.runs)
+    ]
+
+
+def config_hash(identity: dict[str, Any]) -> str:
+    blob = json.dumps(identity, sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def identity_diff(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """Human-readable differences between two identities, e.g. ["budgets: [120] -> [60, 120]"]."""
+    keys = sorted(set(old) | set(new))
+    return [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in keys if old.get(k) != new.get(k)]
+
+
+def parse_int_list(text: str, what: str) -> tuple[int, ...]:
+    """"30,60,120" -> (30, 60, 120); raises ValueError naming `what` and the bad item."""
+    items = [s.strip() for s in str(text).split(",")]
+    if not items or any(not s for s in items):
+        raise ValueError(f"{what}: empty item in {text!r} (expected a comma-separated list of integers)")
+    out: list[int] = []
+    for s in items:
+        try:
+            value = int(s)
+        except ValueError:
+            raise ValueError(f"{what}: {s!r} is not an integer") from None
+        if value not in out:
+            out.append(value)
+    return tuple(out)
+
+
+def parse_name_list(text: str, allowed: tuple[str, ...], what: str) -> tuple[str, ...]:
+    """"tiny,long" -> ("tiny", "long"); unknown names raise ValueError listing the allowed ones."""
+    items = [s.strip() for s in str(text).split(",")]
+    out: list[str] = []
+    for s in items:
+        if not s:
+            raise ValueError(f"{what}: empty item in {text!r}")
+        if s not in allowed:
+            raise ValueError(f"unknown {what} {s!r} (choose from {', '.join(allowed)})")
+        if s not in out:
+            out.append(s)
+    return tuple(out)
