@@ -27,8 +27,9 @@ if ! "$venv/bin/python" -c "import torch" 2>/dev/null; then
   # shellcheck disable=SC2086
   "${pip[@]}" install $torch_spec
 fi
+# The tests include the Ray executor's (issue 7), so the test set-up installs the optional ray extra.
 extras="test"
-[ "$mode" = "run" ] && extras="test"
+[ "$mode" = "test" ] && extras="test,ray"
 "${pip[@]}" install -e ".[$extras]"
 
 export SDL_VIDEODRIVER=offscreen

@@ -1,17 +1,7 @@
 """Fixtures of the `tokenbench run` tests (helpers live in runhelpers.py)."""
 
-import sys
-from pathlib import Path
-
 import pytest
-
-# `.venv/bin/pytest` puts tests/ on sys.path, where tests/reducers/ would shadow the real `reducers`
-# package as a namespace package; the checkout's root goes first so that `import reducers` is the library.
-_REPO = str(Path(__file__).resolve().parents[2])
-if _REPO not in sys.path:
-    sys.path.insert(0, _REPO)
-
-from runhelpers import FAKE, FAKE_KNOBS  # noqa: E402
+from runhelpers import FAKE, FAKE_KNOBS
 
 
 @pytest.fixture
