@@ -160,11 +160,13 @@ class HiCom(Reducer):
         frames: int = 30,
         tokens_per_frame: int = 100,
         text_dim: int | None = None,
+        key_dim: int | None = None,
         grid: tuple[int, int] | None = None,
         local_share: float = 0.75,
         global_head_dim: int = 128,
     ) -> None:
-        super().__init__(budget, dim=dim, frames=frames, tokens_per_frame=tokens_per_frame, text_dim=text_dim)
+        super().__init__(budget, dim=dim, frames=frames, tokens_per_frame=tokens_per_frame, text_dim=text_dim,
+                         key_dim=key_dim)
         if grid is None:
             side = math.isqrt(tokens_per_frame)
             grid = (side, side) if side * side == tokens_per_frame else (1, tokens_per_frame)

@@ -217,6 +217,7 @@ class QFormer(Reducer):
         frames: int = 30,
         tokens_per_frame: int = 100,
         text_dim: int | None = None,
+        key_dim: int | None = None,
         hidden: int | None = None,
         layers: int = 2,
         head_dim: int = 64,
@@ -224,7 +225,8 @@ class QFormer(Reducer):
         cross_attention_freq: int = 2,
         max_text_len: int = 64,
     ) -> None:
-        super().__init__(budget, dim=dim, frames=frames, tokens_per_frame=tokens_per_frame, text_dim=text_dim)
+        super().__init__(budget, dim=dim, frames=frames, tokens_per_frame=tokens_per_frame, text_dim=text_dim,
+                         key_dim=key_dim)
         cfg = QFormerConfig(min(dim, 128) if hidden is None else hidden, layers, head_dim, ffn_ratio,
                             cross_attention_freq, max_text_len)
         self.cfg = cfg

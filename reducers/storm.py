@@ -83,6 +83,7 @@ class SToRM(Reducer):
         frames: int = 30,
         tokens_per_frame: int = 100,
         text_dim: int | None = None,
+        key_dim: int | None = None,
         depth: int = 4,
         radius: int = 1,
         dilation: int = 2,
@@ -92,7 +93,8 @@ class SToRM(Reducer):
         transformer_head_dim: int = 64,
         transformer_ffn_ratio: int = 2,
     ) -> None:
-        super().__init__(budget, dim=dim, frames=frames, tokens_per_frame=tokens_per_frame, text_dim=text_dim)
+        super().__init__(budget, dim=dim, frames=frames, tokens_per_frame=tokens_per_frame, text_dim=text_dim,
+                         key_dim=key_dim)
         if score_weight < 0:
             raise ValueError(f"score_weight (lambda) must be >= 0, got {score_weight}")
         v = self.variant

@@ -25,9 +25,10 @@ FLOAT_SIGNALS = ("text_embeds", "attn_received", "keys", "pseudo_labels")
 
 
 def build(reducer_id: str, *, T: int, N: int, D: int, budget: int, **hparams: object) -> Reducer:
-    """The reducer `reducer_id` sized for this geometry, in eval mode."""
+    """The reducer `reducer_id` sized for this geometry (keys KEY_DIM wide, as make_inputs), in eval mode."""
     reducer = reducers.create(
-        reducer_id, budget=budget, dim=D, frames=T, tokens_per_frame=N, text_dim=TEXT_DIM, **hparams
+        reducer_id, budget=budget, dim=D, frames=T, tokens_per_frame=N, text_dim=TEXT_DIM, key_dim=KEY_DIM,
+        **hparams,
     )
     return reducer.eval()
 

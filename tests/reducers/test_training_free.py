@@ -7,7 +7,7 @@ import dataclasses
 
 import pytest
 import torch
-from reducer_contract import KEY_DIM, build, make_inputs
+from reducer_contract import build, make_inputs
 from torch.utils.flop_counter import FlopCounterMode
 
 import reducers
@@ -96,8 +96,6 @@ def test_merges_equal_their_source_map(reducer_id: str) -> None:
 def test_macs_equal_what_torch_counts(reducer_id: str, allocation: str) -> None:
     """`macs` is analytic; FlopCounterMode counts the matmuls actually run (2 FLOPs per MAC)."""
     hparams: dict[str, object] = {"allocation": allocation} if reducer_id in WITH_GLOBAL else {}
-    if reducer_id in ("tome", "prumerge", "visionzip"):
-        hparams["key_dim"] = KEY_DIM  # the width of ctx.keys in make_inputs
     for t, n, budget in ((3, 16, 7), (2, 25, 50), (4, 9, 3)):
         reducer = build(reducer_id, T=t, N=n, D=D, budget=budget, **hparams)
         tokens, ctx = make_inputs(1, t, n, D, seed=0)
