@@ -57,16 +57,27 @@ class Profile:
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
+# Recipe overrides per profile (tokenbench.train.recipe.Recipe; the default profile uses its defaults).
+_SMOKE_TRAIN: dict[str, Any] = {
+    "data": {"tracks": ["tiny"], "episodes": 3, "heldout_every": 3, "sample_stride": 2},
+    "encoder": {"steps": 4, "batch": 8, "warmup": 1},
+    "all_token": {"steps": 4, "batch": 4, "warmup": 1},
+    "adapt": {"steps": 3, "batch": 4, "warmup": 1},
+    "adapt_samples": 32,
+    "eval_samples": 16,
+}
+
 PROFILES: dict[str, Profile] = {
     "smoke": Profile(
         name="smoke", frames=2, frame_stride=1, tokens_per_frame=100, grid=(10, 10), dim=32,
-        budget=20, text_tokens=16,
+        budget=20, text_tokens=32,
         llm=LLMConfig(hidden=32, layers=1, heads=2, kv_heads=1, intermediate=64),
         llm_large=LLMConfig(hidden=48, layers=2, heads=2, kv_heads=1, intermediate=96),
+        train=_SMOKE_TRAIN,
     ),
     "default": Profile(
-        name="default", frames=10, frame_stride=2, tokens_per_frame=100, grid=(10, 10), dim=128,
-        budget=120, text_tokens=24,
+        name="default", frames=6, frame_stride=2, tokens_per_frame=100, grid=(10, 10), dim=64,
+        budget=120, text_tokens=48,
         llm=LLMConfig(hidden=128, layers=4, heads=4, kv_heads=2, intermediate=344),
         llm_large=LLMConfig(hidden=256, layers=6, heads=8, kv_heads=4, intermediate=688),
     ),

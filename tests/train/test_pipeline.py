@@ -1,0 +1,210 @@
+"""Training stages end to end on tiny synthetic episodes (smoke profile): files, resumption, refusals."""
+
+import dataclasses
+import json
+import pickle
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from tokenbench.cli import main as cli_main
+from tokenbench.model import build_mllm
+from tokenbench.profiles import get_profile
+from tokenbench.train import CheckpointError, ensure_trained
+from tokenbench.train.checkpoints import (
+    adapt_path,
+    all_token_path,
+    encoder_path,
+    report_path,
+    save_checkpoint,
+)
+from tokenbench.train.loop import fit
+from tokenbench.train.recipe import OptimRecipe, Recipe
+from tokenbench.train.synthetic import write_synthetic_episodes
+
+P = get_profile("smoke")
+REDUCERS = ["all", "random", "storm"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("smoke")
+    data = write_synthetic_episodes(root / "data", episodes=4, steps=24)
+    weights = ensure_trained(P, REDUCERS, "adapt", data_dir=data, weights_dir=root / "w", progress=False)
+    return data, weights
+
+
+def test_every_stage_writes_a_checkpoint_and_an_open_loop_report(trained):
+    _, w = trained
+    assert encoder_path(w).is_file()
+    for ckpt in (
+        all_token_path(w, "proxy"),
+        adapt_path(w, "proxy", "random", P.budget),
+        adapt_path(w, "proxy", "storm", P.budget),
+    ):
+        assert ckpt.is_file()
+        report = json.loads(report_path(ckpt).read_text())
+        assert set(report["open_loop"]) >= {"l1", "ade", "fde", "samples"}
+        assert report["open_loop"]["samples"] > 0 and report["fit"]["steps"] > 0
+    heldout = json.loads(report_path(encoder_path(w)).read_text())["heldout"]
+    assert heldout["frames"] > 0
+
+
+def test_finished_stages_are_skipped_and_never_rewritten(trained):
+    data, w = trained
+    files = sorted(w.rglob("*.safetensors"))
+    before = {f: f.stat().st_mtime_ns for f in files}
+    assert ensure_trained(P, REDUCERS, "adapt", data_dir=data, weights_dir=w, progress=False) == w
+    assert {f: f.stat().st_mtime_ns for f in files} == before
+    with pytest.raises(CheckpointError, match="never overwritten"):
+        save_checkpoint(files[0], {"x": torch.zeros(1)}, {"config_hash": "x"})
+
+
+def test_loaded_model_has_the_trained_weights(trained):
+    _, w = trained
+    model = build_mllm(P, "storm", weights=w)
+    stored = load_file(str(adapt_path(w, "proxy", "storm", P.budget)))
+    torch.testing.assert_close(model.head.net[0].weight, stored["head.net.0.weight"])
+    torch.testing.assert_close(model.reducer.input_norm.weight, stored["reducer.input_norm.weight"])
+    base = load_file(str(all_token_path(w, "proxy")))
+    name = next(k for k in base if k.startswith("llm."))
+    torch.testing.assert_close(model.llm.state_dict()[name[4:]], base[name])
+
+
+def test_checkpoint_from_another_config_is_refused(trained):
+    data, w = trained
+    changed = dataclasses.replace(P, train={**P.train, "adapt": {**P.train["adapt"], "steps": 5}})
+    with pytest.raises(CheckpointError, match="config hash"):
+        build_mllm(changed, "storm", weights=w)
+    with pytest.raises(CheckpointError, match="config hash"):
+        ensure_trained(changed, ["storm"], "adapt", data_dir=data, weights_dir=w, progress=False)
+    # the encoder and all-token checkpoints do not depend on the adaptation recipe: still loadable
+    assert build_mllm(changed, "all", weights=w).reducer.id == "all"
+
+
+def test_loading_never_unpickles(trained, monkeypatch):
+    _, w = trained
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a pickle load was attempted")
+
+    monkeypatch.setattr(torch, "load", refuse)
+    monkeypatch.setattr(pickle, "load", refuse)
+    monkeypatch.setattr(pickle, "loads", refuse)
+    for reducer in REDUCERS:
+        build_mllm(P, reducer, weights=w)
+    assert all(f.suffix in (".safetensors", ".json") for f in w.rglob("*") if f.is_file())
+
+
+def test_plug_protocol_takes_training_free_reducers_only(trained):
+    data, w = trained
+    with pytest.raises(ValueError, match="learned"):
+        ensure_trained(P, ["storm"], "plug", data_dir=data, weights_dir=w, progress=False)
+    plugged = build_mllm(P, "tome", weights=w, protocol="plug")
+    base = build_mllm(P, "all", weights=w)
+    torch.testing.assert_close(plugged.head.net[0].weight, base.head.net[0].weight)
+    with pytest.raises(CheckpointError, match="learned"):
+        build_mllm(P, "storm", weights=w, protocol="plug")
+    with pytest.raises(CheckpointError, match="tokenbench train"):
+        build_mllm(P, "tome", weights=w)  # no adapted ToMe in this directory
+
+
+def test_cli_train_and_bad_input(trained, capsys):
+    data, w = trained
+    assert (
+        cli_main(
+            [
+                "train",
+                "--profile",
+                "smoke",
+                "--reducers",
+                "random,storm",
+                "--data",
+                str(data),
+                "--out",
+                str(w),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "storm" in out and "ade" in out and str(w) in out
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["train", "--profile", "smoke", "--reducers", "nope", "--out", str(w)])
+    assert exc.value.code == 2
+    assert "unknown reducer" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli_main(["train", "--profile", "huge"])
+
+
+def test_fit_reduces_a_simple_loss():
+    torch.manual_seed(0)
+    x = torch.randn(64, 3)
+    y = x @ torch.tensor([1.0, -2.0, 0.5])
+    w = torch.nn.Parameter(torch.zeros(3))
+    report = fit(
+        [w],
+        lambda idx, step: (x[idx] @ w - y[idx]).abs().mean(),
+        64,
+        OptimRecipe(steps=150, batch=16, lr=0.05, warmup=5),
+        seed=0,
+        desc="t",
+        progress=False,
+    )
+    assert report.loss_last < 0.25 * report.loss_first
+
+
+def test_recipe_overrides_are_checked():
+    with pytest.raises(ValueError, match="unknown recipe field"):
+        Recipe.for_profile(dataclasses.replace(P, train={"adapt": {"stepz": 1}}))
+    assert Recipe.for_profile(P).adapt.steps == P.train["adapt"]["steps"]
+
+
+def test_hf_checkpoint_is_frozen_from_the_start(trained, tmp_path):
+    from transformers import AutoModelForCausalLM, LlamaConfig
+
+    data, _ = trained
+    conf = LlamaConfig(
+        vocab_size=512,
+        hidden_size=48,
+        num_hidden_layers=1,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        intermediate_size=96,
+        max_position_embeddings=512,
+    )
+    torch.manual_seed(0)
+    AutoModelForCausalLM.from_config(conf).save_pretrained(tmp_path / "llama")
+    before = load_file(str(tmp_path / "llama" / "model.safetensors"))
+    w = ensure_trained(
+        P,
+        ["all", "random"],
+        "adapt",
+        data_dir=data,
+        weights_dir=tmp_path / "w",
+        progress=False,
+        llm=tmp_path / "llama",
+    )
+    model = build_mllm(P, "random", weights=w, llm_path=tmp_path / "llama")
+    stored = load_file(str(all_token_path(w, model.llm_tag)))
+    assert not any(k.startswith("llm.") for k in stored)  # only projector + head were trained
+    for name, value in model.llm.state_dict().items():
+        if name in before:
+            torch.testing.assert_close(value, before[name])
+
+
+def test_shipped_float16_copies_load_with_the_same_hash(trained, tmp_path):
+    from tokenbench.train.ship import ship
+
+    _, w = trained
+    dest = ship(w, "smoke", dest=tmp_path / "shipped")
+    assert json.loads((dest / "config.json").read_text())["profile_config_hash"] == P.config_hash()
+    shipped = build_mllm(P, "storm", weights=dest)
+    original = build_mllm(P, "storm", weights=w)
+    torch.testing.assert_close(shipped.head.net[0].weight, original.head.net[0].weight, rtol=1e-3, atol=1e-3)
+    assert (
+        load_file(str(adapt_path(dest, "proxy", "storm", P.budget)))["head.net.0.weight"].dtype
+        == torch.float16
+    )

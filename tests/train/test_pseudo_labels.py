@@ -1,0 +1,100 @@
+"""Pseudo-labels from the last-layer hook (SDPA everywhere) equal those of a fully eager pass."""
+
+import copy
+
+import pytest
+import torch
+from transformers import AutoModelForCausalLM, Qwen2Config
+
+from tokenbench.model import build_mllm
+from tokenbench.model.llm import decoder_of
+from tokenbench.profiles import get_profile
+from tokenbench.train.pseudo_labels import LastLayerAttention, column_means, normalise_labels, pseudo_labels
+
+P = get_profile("smoke")
+
+
+def random_frames(model, batch, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    rgb = torch.randint(0, 256, (batch, 128, 128, 3), generator=g, dtype=torch.uint8)
+    bev = (torch.rand(batch, 3, 64, 64, generator=g) < 0.3).to(torch.uint8) * 255
+    return [model.encode_frame(rgb, bev, torch.full((batch,), 6.0)) for _ in range(P.frames)]
+
+
+def eager_attention(model, frames, ids, mask):
+    """The reference: the whole LLM in eager mode with output_attentions, last layer, heads averaged."""
+    eager = copy.deepcopy(model.llm)
+    eager.set_attn_implementation("eager")
+    inputs = model.llm_inputs(frames, ids, mask)
+    out = decoder_of(eager)(
+        inputs_embeds=inputs.inputs_embeds,
+        position_ids=inputs.position_ids,
+        attention_mask=inputs.attention_mask,
+        output_attentions=True,
+        use_cache=False,
+    )
+    return out.attentions[-1].mean(dim=1), inputs
+
+
+def qwen2_path(tmp_path):
+    conf = Qwen2Config(
+        vocab_size=512,
+        hidden_size=48,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        num_key_value_heads=2,
+        intermediate_size=96,
+        max_position_embeddings=512,
+    )
+    torch.manual_seed(1)
+    AutoModelForCausalLM.from_config(conf).save_pretrained(tmp_path / "qwen2")
+    return tmp_path / "qwen2"
+
+
+@pytest.mark.parametrize("family", ["llama", "qwen2"])
+def test_hook_equals_eager_output_attentions(family, tmp_path):
+    model = build_mllm(P, "all", llm_path=qwen2_path(tmp_path) if family == "qwen2" else None)
+    assert model.llm.config._attn_implementation == "sdpa"
+    frames = random_frames(model, 2)
+    ids, mask = model.encode_text(["turn left at the next intersection", "go"])  # different lengths: padding
+    assert not mask.all()
+    with torch.no_grad():
+        ref_probs, inputs = eager_attention(model, frames, ids, mask)
+        with LastLayerAttention(model.llm) as hook:
+            model.waypoints_from(model.llm_inputs(frames, ids, mask))
+            probs = hook.head_mean_probabilities()
+        k = inputs.visual_count
+        valid = torch.cat([torch.ones(2, k, dtype=torch.bool), mask], dim=1)
+        # every real query row agrees (padded rows are not queries: they never vote)
+        torch.testing.assert_close(probs[valid], ref_probs[valid], rtol=1e-4, atol=1e-5)
+        for causal in ("visible", "all"):
+            expected = normalise_labels(column_means(ref_probs, valid, causal)[:, :k], "sum1")
+            got = pseudo_labels(model, frames, ids, mask, causal=causal, normalise="sum1")
+            assert got.shape == (2, P.frames * P.tokens_per_frame)
+            torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-7)
+    assert model.llm.config._attn_implementation == "sdpa"  # the hook never switched attention
+
+
+def test_column_means_treat_the_causal_mask_as_stated():
+    # 3 positions, uniform causal attention: row i spreads 1/(i+1) over keys 0..i
+    probs = torch.tensor([[[1.0, 0, 0], [0.5, 0.5, 0], [1 / 3, 1 / 3, 1 / 3]]])
+    valid = torch.ones(1, 3, dtype=torch.bool)
+    literal = column_means(probs, valid, "all")
+    torch.testing.assert_close(literal, torch.tensor([[11 / 18, 5 / 18, 1 / 9]]))  # biased to early keys
+    visible = column_means(probs, valid, "visible")
+    torch.testing.assert_close(visible, torch.tensor([[11 / 18, 5 / 12, 1 / 3]]))
+    # a padded query (the last) does not vote
+    masked = column_means(probs, torch.tensor([[True, True, False]]), "all")
+    torch.testing.assert_close(masked, torch.tensor([[0.75, 0.25, 0.0]]))
+    torch.testing.assert_close(normalise_labels(visible, "sum1").sum(), torch.tensor(1.0))
+    torch.testing.assert_close(normalise_labels(visible, "mean1").mean(), torch.tensor(1.0))
+    with pytest.raises(ValueError, match="causal"):
+        column_means(probs, valid, "nope")
+
+
+def test_pseudo_labels_need_an_all_token_model():
+    model = build_mllm(P, "random")
+    frames = random_frames(model, 1)
+    ids, mask = model.encode_text(["go"])
+    with pytest.raises(ValueError, match="all-token"):
+        pseudo_labels(model, frames, ids, mask)

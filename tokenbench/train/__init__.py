@@ -1,0 +1,16 @@
+"""Training the shared driving MLLM: stages, recipe, pseudo-labels, checkpoints, open-loop evaluation.
+
+    from tokenbench.train import ensure_trained, weights_dir
+    root = ensure_trained("default", ["storm", "random"], "adapt")   # trains only what is missing
+    weights_dir("default")   # packaged weights if shipped, else $TOKENBENCH_HOME/<profile>
+
+See tokenbench/train/pipeline.py for the stages and docs/model.md for the recipe and the numbers.
+"""
+
+from .checkpoints import CheckpointError
+from .pipeline import default_data_dir as data_dir
+from .pipeline import default_weights_dir as weights_dir
+from .pipeline import ensure_trained
+from .recipe import Recipe
+
+__all__ = ["CheckpointError", "Recipe", "data_dir", "ensure_trained", "weights_dir"]

@@ -1,0 +1,56 @@
+"""Stage 3: adapt one reducer with encoder and LLM frozen — the same recipe for every reducer.
+
+Trained: the projector and waypoint head (initialised from the all-token model) and the reducer's own
+parameters (if `reducer.learned`). Loss: l1 waypoints + sum(ctx.aux_losses); reducers whose
+`train_signals` include `pseudo_labels` (the SToRM family) get the cached pseudo-labels. Same data,
+steps, batch, learning rate and seed for every reducer: only the reduction module differs.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from tokenbench.model.mllm import DrivingMLLM
+
+from .data import FeatureBank, SampleSet
+from .loop import FitReport, fit
+from .objective import driving_loss
+from .recipe import Recipe
+
+
+def adapt_reducer(
+    model: DrivingMLLM,
+    bank: FeatureBank,
+    samples: SampleSet,
+    recipe: Recipe,
+    labels: Tensor | None = None,
+    progress: bool = True,
+) -> FitReport:
+    red = model.reducer
+    needs = "pseudo_labels" in red.required_signals(training=True)
+    if needs and labels is None:
+        raise ValueError(f"reducer {red.id!r} trains on pseudo_labels, none were given")
+    torch.manual_seed(recipe.seed)
+    for p in red.parameters():
+        p.requires_grad_(True)
+    params = list(model.projector.parameters()) + list(model.head.parameters()) + list(red.parameters())
+    model.projector.train()
+    model.head.train()
+    red.train()
+    try:
+        return fit(
+            params,
+            lambda idx, step: driving_loss(
+                model, bank, samples, idx, step, recipe.seed, labels if needs else None
+            ),
+            len(samples),
+            recipe.adapt,
+            recipe.seed,
+            f"stage 3: {red.id}@{red.budget}",
+            progress,
+        )
+    finally:
+        model.eval()
+        for p in red.parameters():
+            p.requires_grad_(False)

@@ -1,0 +1,140 @@
+"""Checkpoints: safetensors files with a JSON header naming the config hash they were trained under.
+
+Layout of a weights directory (one per profile; `tokenbench.train.weights_dir(profile)`):
+
+    encoder.safetensors  (+ encoder.json)                 stage 1: the perception-pretrained encoder
+    <llm_tag>/all-token.safetensors  (+ .json)            stage 2: LLM (proxy only) + projector + head
+    <llm_tag>/adapt/<reducer>@<budget>.safetensors (+ .json)  stage 3: projector + head + reducer params
+
+`llm_tag` is `proxy` (profile.llm), `proxy-large` (profile.llm_large) or `hf-<name>-<hash>` (`--llm PATH`).
+Each .json next to a checkpoint holds its open-loop waypoint errors on held-out episodes and timing.
+
+Loading reads safetensors only (`safetensors.torch.load_file`): nothing is ever unpickled. A checkpoint
+whose stored config hash differs from the current config's is refused with `CheckpointError`; a
+finished checkpoint is never overwritten (writes go to a temp file, then an atomic rename, and a
+stage that finds its checkpoint skips).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+from torch import Tensor
+
+FORMAT = "tokenbench-checkpoint-v1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, unreadable, or was trained under a different config."""
+
+
+def encoder_path(root: Path) -> Path:
+    return Path(root) / "encoder.safetensors"
+
+
+def all_token_path(root: Path, llm_tag: str) -> Path:
+    return Path(root) / llm_tag / "all-token.safetensors"
+
+
+def adapt_path(root: Path, llm_tag: str, reducer: str, budget: int) -> Path:
+    return Path(root) / llm_tag / "adapt" / f"{reducer}@{budget}.safetensors"
+
+
+def report_path(checkpoint: Path) -> Path:
+    return Path(checkpoint).with_suffix(".json")
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_checkpoint(path: Path, tensors: dict[str, Tensor], meta: dict[str, Any]) -> None:
+    """Write `tensors` + `meta` atomically; refuse to overwrite a finished checkpoint."""
+    path = Path(path)
+    if path.exists():
+        raise CheckpointError(f"{path} exists already: a finished checkpoint is never overwritten")
+    if "config_hash" not in meta:
+        raise ValueError("checkpoint meta needs a config_hash")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        flat = {k: v.detach().to("cpu").contiguous().clone() for k, v in tensors.items()}
+        save_file(flat, tmp, metadata={"format": FORMAT, "meta": json.dumps(meta, sort_keys=True)})
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def read_meta(path: Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} not found")
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            header = fh.metadata() or {}
+    except Exception as err:  # safetensors raises its own error types for corrupt files
+        raise CheckpointError(f"{path}: not a readable safetensors checkpoint ({err})") from err
+    if header.get("format") != FORMAT or "meta" not in header:
+        raise CheckpointError(f"{path}: not a tokenbench checkpoint (no {FORMAT} header)")
+    return json.loads(header["meta"])
+
+
+def check_hash(path: Path, meta: dict[str, Any], expected_hash: str) -> None:
+    found = meta.get("config_hash")
+    if found != expected_hash:
+        raise CheckpointError(
+            f"{path} was trained under config hash {found}, but the current config hashes to {expected_hash} "
+            f"(the profile, recipe, reducer, budget or LLM differ). Train into a fresh directory "
+            f"(`tokenbench train --out DIR`) or remove the stale checkpoint; it is never overwritten."
+        )
+
+
+def load_checkpoint(path: Path, expected_hash: str) -> tuple[dict[str, Tensor], dict[str, Any]]:
+    """(tensors, meta) of a checkpoint trained under `expected_hash`; CheckpointError otherwise."""
+    meta = read_meta(path)
+    check_hash(path, meta, expected_hash)
+    return load_file(str(path), device="cpu"), meta
+
+
+def is_finished(path: Path, expected_hash: str) -> bool:
+    """True if the checkpoint exists with the expected hash; False if absent; CheckpointError if stale."""
+    if not Path(path).exists():
+        return False
+    check_hash(path, read_meta(path), expected_hash)
+    return True
+
+
+def prefixed(module: torch.nn.Module, prefix: str) -> dict[str, Tensor]:
+    """A module's state dict (parameters and buffers) with `prefix.` keys."""
+    return {f"{prefix}.{k}": v for k, v in module.state_dict().items()}
+
+
+def load_prefixed(module: torch.nn.Module, tensors: dict[str, Tensor], prefix: str, path: Path) -> None:
+    """Load the `prefix.` entries into `module` strictly; a missing or extra key is a CheckpointError."""
+    sub = {k[len(prefix) + 1 :]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
+    result = module.load_state_dict(sub, strict=False)
+    if result.missing_keys or result.unexpected_keys:
+        raise CheckpointError(
+            f"{path}: {prefix} weights do not fit the model (missing {result.missing_keys[:5]}, "
+            f"unexpected {result.unexpected_keys[:5]})"
+        )

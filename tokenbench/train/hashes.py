@@ -1,0 +1,83 @@
+"""Config hashes of the training stages: what each checkpoint depends on, and nothing more.
+
+    encoder    geometry (D, grid) + encoder architecture + data / encoder recipe + seed
+    all-token  encoder hash + frames, stride, text length + LLM identity + tokenizer + all-token recipe
+    adapt      all-token hash + reducer id + budget + adaptation recipe (+ pseudo-label recipe for the
+               reducers whose train_signals include pseudo_labels)
+
+So changing the adaptation recipe invalidates stage 3 only, and a stale checkpoint is refused rather
+than silently reused (tokenbench.train.checkpoints.check_hash).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import reducers
+from tokenbench.model.build import encoder_config, tokenizer_digest
+from tokenbench.model.llm import llm_identity
+from tokenbench.model.mllm import DrivingMLLM
+from tokenbench.profiles import Profile
+from tokenbench.sim.dataset import config_hash
+
+from .recipe import Recipe
+
+
+def encoder_hash(profile: Profile, recipe: Recipe) -> str:
+    return config_hash(
+        {
+            "stage": "encoder",
+            "dim": profile.dim,
+            "grid": list(profile.grid),
+            "N": profile.tokens_per_frame,
+            "arch": dataclasses.asdict(encoder_config(profile)),
+            "recipe": dataclasses.asdict(recipe.encoder),
+            "bev_weight": recipe.encoder_bev_weight,
+            "data": dataclasses.asdict(recipe.data),
+            "seed": recipe.seed,
+        }
+    )
+
+
+def all_token_hash(model: DrivingMLLM, recipe: Recipe) -> str:
+    p = model.profile
+    return config_hash(
+        {
+            "stage": "all-token",
+            "encoder": encoder_hash(p, recipe),
+            "frames": p.frames,
+            "frame_stride": p.frame_stride,
+            "text_tokens": p.text_tokens,
+            "llm": llm_identity(model.llm),
+            "llm_tag": model.llm_tag,
+            "tokenizer": tokenizer_digest(model.tokenizer),
+            "recipe": dataclasses.asdict(recipe.all_token),
+            "data": dataclasses.asdict(recipe.data),
+            "seed": recipe.seed,
+        }
+    )
+
+
+def needs_pseudo_labels(reducer: reducers.Reducer) -> bool:
+    return "pseudo_labels" in reducer.required_signals(training=True)
+
+
+# Bumped when the stage-3 harness changes what a checkpoint means (2: explicit attention mask, so
+# transformers never treats reduced-token positions as packed sequences).
+ADAPT_VERSION = 2
+
+
+def adapt_hash(model: DrivingMLLM, recipe: Recipe) -> str:
+    red = model.reducer
+    return config_hash(
+        {
+            "version": ADAPT_VERSION,
+            "stage": "adapt",
+            "all_token": all_token_hash(model, recipe),
+            "reducer": red.id,
+            "budget": red.budget,
+            "recipe": dataclasses.asdict(recipe.adapt),
+            "samples": recipe.adapt_samples,
+            "pseudo": dataclasses.asdict(recipe.pseudo) if needs_pseudo_labels(red) else None,
+        }
+    )

@@ -1,0 +1,70 @@
+"""Load trained weights into a DrivingMLLM, checking each checkpoint's config hash (safetensors only).
+
+protocol "adapt": encoder + all-token LLM, then the reducer's stage-3 checkpoint (projector, head and
+                  the reducer's parameters); for `all` the all-token model is the reducer's model.
+protocol "plug":  encoder + the all-token model (LLM, projector, head) with a training-free reducer
+                  plugged in, no adaptation. A learned reducer cannot be plugged (it has no weights).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from tokenbench.model.mllm import DrivingMLLM
+
+from .checkpoints import (
+    CheckpointError,
+    adapt_path,
+    all_token_path,
+    encoder_path,
+    load_checkpoint,
+    load_prefixed,
+)
+from .hashes import adapt_hash, all_token_hash, encoder_hash
+from .recipe import Recipe
+
+
+def _missing(path: Path, what: str, model: DrivingMLLM, root: Path) -> CheckpointError:
+    red = model.reducer
+    return CheckpointError(
+        f"no {what} checkpoint at {path}; train it with `tokenbench train --profile {model.profile.name} "
+        f"--reducers {red.id} --budget {red.budget} --out {root}`"
+    )
+
+
+def load_weights(model: DrivingMLLM, root: Path, protocol: str = "adapt") -> DrivingMLLM:
+    recipe = Recipe.for_profile(model.profile)
+    root = Path(root)
+    enc = encoder_path(root)
+    if not enc.exists():
+        raise _missing(enc, "encoder", model, root)
+    tensors, _ = load_checkpoint(enc, encoder_hash(model.profile, recipe))
+    load_prefixed(model.encoder, tensors, "encoder", enc)
+
+    base = all_token_path(root, model.llm_tag)
+    if not base.exists():
+        raise _missing(base, "all-token model", model, root)
+    tensors, _ = load_checkpoint(base, all_token_hash(model, recipe))
+    if model.llm_choice.is_proxy:
+        load_prefixed(model.llm, tensors, "llm", base)
+    load_prefixed(model.projector, tensors, "projector", base)
+    load_prefixed(model.head, tensors, "head", base)
+
+    red = model.reducer
+    if protocol == "plug":
+        if red.learned:
+            raise CheckpointError(
+                f"reducer {red.id!r} is learned: it cannot be plugged in without training "
+                f"(use protocol 'adapt')"
+            )
+        return model
+    if not red.keeps_count:  # the identity reducer: its model is the all-token model
+        return model
+    path = adapt_path(root, model.llm_tag, red.id, red.budget)
+    if not path.exists():
+        raise _missing(path, f"adapted {red.id}@{red.budget}", model, root)
+    tensors, _ = load_checkpoint(path, adapt_hash(model, recipe))
+    load_prefixed(model.projector, tensors, "projector", path)
+    load_prefixed(model.head, tensors, "head", path)
+    load_prefixed(red, tensors, "reducer", path)
+    return model

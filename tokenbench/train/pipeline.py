@@ -1,0 +1,417 @@
+"""`ensure_trained`: run the training stages that are missing, skip the finished ones, return the weights dir.
+
+    stage 0  data        expert episodes (collected with the simulator if the data directory is empty)
+    stage 1  encoder     perception pretraining, then frozen                 -> encoder.safetensors
+    stage 2  all-token   proxy LLM + projector + head, then frozen -> <llm>/all-token.safetensors
+             pseudo-labels for the stage-3 samples (cached, shared by every reducer that trains on them)
+    stage 3  adapt       per reducer: projector + head + reducer -> <llm>/adapt/<id>@<budget>.safetensors
+
+Resumable at stage granularity: a stage whose checkpoint exists with the current config hash is skipped
+(never retrained, never overwritten); one with another hash is refused (CheckpointError). Encoder features
+and pseudo-labels are cached under <data>/cache/, keyed by the hash of what produced them. Stage 3 can
+run its reducers in several worker processes (`workers`), each with `recipe.threads` torch threads.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+import reducers as reducer_lib
+from tokenbench.model.build import build_mllm, build_reducer, resolve_profile
+from tokenbench.model.mllm import DrivingMLLM
+from tokenbench.profiles import Profile
+from tokenbench.sim.dataset import config_hash
+
+from .adapt import adapt_reducer
+from .all_token import train_all_token
+from .checkpoints import (
+    adapt_path,
+    all_token_path,
+    atomic_write_text,
+    encoder_path,
+    is_finished,
+    load_checkpoint,
+    load_prefixed,
+    prefixed,
+    report_path,
+    save_checkpoint,
+)
+from .collect import ensure_data, load_all
+from .data import FeatureBank, FrameStore, SampleSet, encode_store, split_episodes
+from .encoder_stage import pretrain_errors, train_encoder
+from .evaluate import open_loop_errors
+from .hashes import adapt_hash, all_token_hash, encoder_hash, needs_pseudo_labels
+from .pseudo_labels import pseudo_labels
+from .recipe import Recipe
+
+PACKAGED_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "weights"
+PROTOCOLS = ("adapt", "plug")
+
+
+def home() -> Path:
+    return Path(os.environ.get("TOKENBENCH_HOME") or Path.home() / ".cache" / "tokenbench")
+
+
+def default_weights_dir(profile: str | Profile) -> Path:
+    """Packaged weights (tokenbench/assets/weights/<profile>/) if shipped, else $TOKENBENCH_HOME/<profile>."""
+    prof = resolve_profile(profile)
+    packaged = PACKAGED_WEIGHTS / prof.name
+    if encoder_path(packaged).exists():
+        return packaged
+    return home() / prof.name
+
+
+def default_data_dir(profile: str | Profile) -> Path:
+    return home() / "data" / resolve_profile(profile).name
+
+
+def log(msg: str) -> None:
+    print(f"[tokenbench train] {msg}", file=sys.stderr, flush=True)
+
+
+@contextmanager
+def torch_threads(n: int):
+    old = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(n)))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
+def expand_reducers(items: Sequence[str]) -> list[str]:
+    """Reducer ids (or wildcards) -> ids. In a list, "all" is the identity reducer's id, as in a
+    comma spec (the CLI's `--reducers all` alone means every reducer; it resolves before calling)."""
+    if isinstance(items, str):
+        raise TypeError("reducers must be a list of ids, e.g. ['storm', 'random']")
+    out: list[str] = []
+    for item in items:
+        ids = ["all"] if item == "all" else reducer_lib.resolve(item)
+        out.extend(r for r in ids if r not in out)
+    return out
+
+
+def with_reducer(base: DrivingMLLM, reducer: str, budget: int, seed: int) -> DrivingMLLM:
+    """A model sharing base's frozen encoder and LLM, with its own reducer and a copy of projector/head."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)  # every reducer's parameters are initialised from the same seed
+        red = build_reducer(base.profile, reducer, budget, base.hidden)
+    model = DrivingMLLM(
+        base.profile,
+        base.encoder,
+        red,
+        copy.deepcopy(base.projector),
+        base.llm,
+        copy.deepcopy(base.head),
+        base.tokenizer,
+    )
+    model.llm_choice, model.llm_tag = base.llm_choice, base.llm_tag
+    return model.eval()
+
+
+def write_report(checkpoint: Path, report: dict) -> None:
+    atomic_write_text(report_path(checkpoint), json.dumps(report, indent=1, sort_keys=True) + "\n")
+
+
+class Trainer:
+    """Holds what the stages share (profile, recipe, directories, data, the base model)."""
+
+    def __init__(self, profile: Profile, root: Path, data: Path, llm, llm_size: str, progress: bool) -> None:
+        self.profile, self.root, self.data, self.progress = profile, root, data, progress
+        self.recipe = Recipe.for_profile(profile)
+        self.base = build_mllm(profile, "all", llm_path=llm, llm_size=llm_size, seed=self.recipe.seed)
+        self._stores: tuple[FrameStore, FrameStore] | None = None
+        self._banks: dict[str, FeatureBank] = {}
+        self._samples: dict[str, SampleSet] = {}
+        self.timings: dict[str, float] = {}
+
+    # ---------------------------------------------------------------- hashes / paths
+    def encoder_ckpt(self) -> tuple[Path, str]:
+        return encoder_path(self.root), encoder_hash(self.profile, self.recipe)
+
+    def all_token_ckpt(self) -> tuple[Path, str]:
+        return all_token_path(self.root, self.base.llm_tag), all_token_hash(self.base, self.recipe)
+
+    def adapt_ckpt(self, model: DrivingMLLM) -> tuple[Path, str]:
+        red = model.reducer
+        return adapt_path(self.root, self.base.llm_tag, red.id, red.budget), adapt_hash(model, self.recipe)
+
+    def meta(self, stage: str, chash: str, **extra) -> dict:
+        return {
+            "config_hash": chash,
+            "stage": stage,
+            "profile": self.profile.name,
+            "profile_hash": self.profile.config_hash(),
+            "llm_tag": self.base.llm_tag,
+            "recipe": self.recipe.to_dict(),
+            **extra,
+        }
+
+    # ---------------------------------------------------------------- data
+    def stores(self) -> tuple[FrameStore, FrameStore]:
+        if self._stores is None:
+            dirs = ensure_data(self.data, self.recipe, self.progress)
+            train, held = split_episodes(load_all(dirs), self.recipe.data.heldout_every)
+            self._stores = FrameStore.from_episodes(train), FrameStore.from_episodes(held)
+            log(
+                f"data: {len(train)} training and {len(held)} held-out episodes, "
+                f"{len(self._stores[0])} + {len(self._stores[1])} frames ({self.data})"
+            )
+        return self._stores
+
+    def samples(self, split: str) -> SampleSet:
+        if split not in self._samples:
+            store = self.stores()[0 if split == "train" else 1]
+            p = self.profile
+            s = SampleSet.build(
+                store,
+                p.frames,
+                p.frame_stride,
+                self.recipe.data.sample_stride,
+                self.base.tokenizer,
+                p.text_tokens,
+            )
+            self._samples[split] = s if split == "train" else s.spread(self.recipe.eval_samples)
+        return self._samples[split]
+
+    def bank(self, split: str) -> FeatureBank:
+        """Frozen-encoder features of every frame of a split, cached under <data>/cache/."""
+        if split not in self._banks:
+            _, ehash = self.encoder_ckpt()
+            path = self.data / "cache" / f"features-{ehash}-{split}.safetensors"
+            store = self.stores()[0 if split == "train" else 1]
+            if path.exists():
+                t = load_file(str(path))
+                bank = FeatureBank(t["tokens"], t["attn_received"], t["keys"])
+            else:
+                start = time.perf_counter()
+                bank = encode_store(self.base.encoder, store, progress=self.progress)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(".tmp")
+                save_file(
+                    {"tokens": bank.tokens, "attn_received": bank.attn_received, "keys": bank.keys}, str(tmp)
+                )
+                tmp.replace(path)
+                self.timings[f"encode features ({split})"] = time.perf_counter() - start
+            if bank.tokens.shape[0] != len(store):
+                raise RuntimeError(
+                    f"{path} holds {bank.tokens.shape[0]} frames, the data has {len(store)}: "
+                    f"the data changed; delete {path.parent}"
+                )
+            self._banks[split] = bank
+        return self._banks[split]
+
+    # ---------------------------------------------------------------- stage 1
+    def encoder(self) -> None:
+        path, chash = self.encoder_ckpt()
+        if is_finished(path, chash):
+            tensors, _ = load_checkpoint(path, chash)
+            load_prefixed(self.base.encoder, tensors, "encoder", path)
+            return
+        train, held = self.stores()
+        log(f"stage 1: encoder pretraining on {len(train)} frames")
+        fit, heads = train_encoder(self.base.encoder, train, self.recipe, self.progress)
+        errors = pretrain_errors(self.base.encoder, heads, held)
+        save_checkpoint(path, prefixed(self.base.encoder, "encoder"), self.meta("encoder", chash))
+        write_report(path, {"config_hash": chash, "fit": fit.to_dict(), "heldout": errors})
+        self.timings["stage 1 encoder"] = fit.seconds
+        log(f"stage 1 done in {fit.seconds:.0f} s; held-out {errors}")
+
+    # ---------------------------------------------------------------- stage 2
+    def all_token(self) -> None:
+        path, chash = self.all_token_ckpt()
+        if is_finished(path, chash):
+            tensors, _ = load_checkpoint(path, chash)
+            if self.base.llm_choice.is_proxy:
+                load_prefixed(self.base.llm, tensors, "llm", path)
+            load_prefixed(self.base.projector, tensors, "projector", path)
+            load_prefixed(self.base.head, tensors, "head", path)
+            return
+        samples = self.samples("train")
+        log(f"stage 2: all-token model ({self.base.llm_tag}) on {len(samples)} samples")
+        fit = train_all_token(self.base, self.bank("train"), samples, self.recipe, self.progress)
+        errors = open_loop_errors(
+            self.base, self.bank("heldout"), self.samples("heldout"), seed=self.recipe.seed
+        )
+        tensors = {**prefixed(self.base.projector, "projector"), **prefixed(self.base.head, "head")}
+        if self.base.llm_choice.is_proxy:
+            tensors.update(prefixed(self.base.llm, "llm"))
+        save_checkpoint(path, tensors, self.meta("all-token", chash, reducer="all"))
+        write_report(
+            path, {"config_hash": chash, "reducer": "all", "fit": fit.to_dict(), "open_loop": errors}
+        )
+        self.timings["stage 2 all-token"] = fit.seconds
+        log(f"stage 2 done in {fit.seconds:.0f} s; open-loop {errors}")
+
+    # ---------------------------------------------------------------- pseudo-labels
+    def adapt_samples(self) -> SampleSet:
+        return self.samples("train").spread(self.recipe.adapt_samples)
+
+    def labels(self) -> torch.Tensor:
+        """Pseudo-labels [S_adapt, T*N] of the stage-3 samples (one all-token pass each, cached)."""
+        _, ahash = self.all_token_ckpt()
+        samples = self.adapt_samples()
+        key = config_hash({"all_token": ahash, "pseudo": self.recipe.pseudo.__dict__, "n": len(samples)})
+        path = self.data / "cache" / f"pseudo-labels-{key}.safetensors"
+        if path.exists():
+            return load_file(str(path))["labels"]
+        from tqdm import tqdm
+
+        start = time.perf_counter()
+        bank, out, batch = self.bank("train"), [], 16
+        for s in tqdm(
+            range(0, len(samples), batch), desc="pseudo-labels", disable=not self.progress, leave=False
+        ):
+            idx = torch.arange(s, min(s + batch, len(samples)))
+            out.append(
+                pseudo_labels(
+                    self.base,
+                    bank.window(samples.frame_index[idx]),
+                    samples.text_ids[idx],
+                    samples.text_mask[idx],
+                    self.recipe.pseudo.causal,
+                    self.recipe.pseudo.normalise,
+                ).float()
+            )
+        labels = torch.cat(out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        save_file({"labels": labels}, str(tmp))
+        tmp.replace(path)
+        self.timings["pseudo-labels"] = time.perf_counter() - start
+        log(f"pseudo-labels for {len(samples)} samples in {time.perf_counter() - start:.0f} s")
+        return labels
+
+    # ---------------------------------------------------------------- stage 3
+    def adapt(self, reducer: str, budget: int) -> None:
+        model = with_reducer(self.base, reducer, budget, self.recipe.seed)
+        path, chash = self.adapt_ckpt(model)
+        if is_finished(path, chash):
+            return
+        samples = self.adapt_samples()
+        labels = self.labels() if needs_pseudo_labels(model.reducer) else None
+        fit = adapt_reducer(model, self.bank("train"), samples, self.recipe, labels, self.progress)
+        errors = open_loop_errors(model, self.bank("heldout"), self.samples("heldout"), seed=self.recipe.seed)
+        tensors = {
+            **prefixed(model.projector, "projector"),
+            **prefixed(model.head, "head"),
+            **prefixed(model.reducer, "reducer"),
+        }
+        save_checkpoint(path, tensors, self.meta("adapt", chash, reducer=reducer, budget=budget))
+        write_report(
+            path,
+            {
+                "config_hash": chash,
+                "reducer": reducer,
+                "budget": budget,
+                "fit": fit.to_dict(),
+                "open_loop": errors,
+            },
+        )
+        self.timings[f"stage 3 {reducer}@{budget}"] = fit.seconds
+        log(f"stage 3 {reducer}@{budget} done in {fit.seconds:.0f} s; open-loop {errors}")
+
+
+def missing_adapt(trainer: Trainer, ids: Sequence[str], budget: int) -> list[str]:
+    out = []
+    for rid in ids:
+        if not reducer_lib.get_class(rid).keeps_count:
+            continue  # the identity reducer's model is the all-token model
+        model = with_reducer(trainer.base, rid, budget, trainer.recipe.seed)
+        path, chash = trainer.adapt_ckpt(model)
+        if not is_finished(path, chash):
+            out.append(rid)
+    return out
+
+
+def ensure_trained(
+    profile: str | Profile,
+    reducers: Sequence[str] = ("all",),
+    protocol: str = "adapt",
+    *,
+    data_dir: Path | str | None = None,
+    weights_dir: Path | str | None = None,
+    progress: bool = True,
+    budget: int | None = None,
+    llm: str | Path | None = None,
+    llm_size: str = "base",
+    workers: int = 1,
+) -> Path:
+    """Train only what `reducers` under `protocol` still need; return the weights directory."""
+    prof = resolve_profile(profile)
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r} (choose {', '.join(PROTOCOLS)})")
+    ids = expand_reducers(list(reducers))
+    if protocol == "plug":
+        learned = [r for r in ids if reducer_lib.get_class(r).learned]
+        if learned:
+            raise ValueError(
+                f"protocol 'plug' runs training-free reducers only; {', '.join(learned)} "
+                f"are learned (use protocol 'adapt')"
+            )
+    budget = prof.budget if budget is None else int(budget)
+    root = Path(weights_dir) if weights_dir is not None else default_weights_dir(prof)
+    data = Path(data_dir) if data_dir is not None else default_data_dir(prof)
+    trainer = Trainer(prof, root, data, llm, llm_size, progress)
+    recipe = trainer.recipe
+    with torch_threads(recipe.threads):
+        need_enc = not is_finished(*trainer.encoder_ckpt())
+        need_base = not is_finished(*trainer.all_token_ckpt())
+        todo = missing_adapt(trainer, ids, budget) if protocol == "adapt" else []
+        if not (need_enc or need_base or todo):
+            return root
+        start = time.perf_counter()
+        trainer.encoder()
+        trainer.all_token()
+        if todo and any(
+            needs_pseudo_labels(with_reducer(trainer.base, r, budget, recipe.seed).reducer) for r in todo
+        ):
+            trainer.labels()
+        if workers > 1 and len(todo) > 1:
+            trainer.bank("train"), trainer.bank("heldout")  # cache features before the workers start
+            run_workers(prof, todo, budget, root, data, llm, llm_size, workers)
+        else:
+            for rid in todo:
+                trainer.adapt(rid, budget)
+        trainer.timings["total"] = time.perf_counter() - start
+        log("timings (s): " + ", ".join(f"{k} {v:.0f}" for k, v in trainer.timings.items()))
+    return root
+
+
+def _worker(args: tuple) -> None:
+    prof, ids, budget, root, data, llm, llm_size = args
+    ensure_trained(
+        prof,
+        ids,
+        "adapt",
+        data_dir=data,
+        weights_dir=root,
+        progress=False,
+        budget=budget,
+        llm=llm,
+        llm_size=llm_size,
+        workers=1,
+    )
+
+
+def run_workers(
+    prof: Profile, todo: list[str], budget: int, root: Path, data: Path, llm, llm_size: str, workers: int
+) -> None:
+    """Stage 3 in `workers` processes (round-robin split of the reducers; each trains its share)."""
+    import multiprocessing as mp
+
+    shares = [todo[i::workers] for i in range(workers)]
+    log(f"stage 3 in {workers} processes: " + "; ".join(",".join(s) for s in shares if s))
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers) as pool:
+        pool.map(_worker, [(prof, s, budget, root, data, llm, llm_size) for s in shares if s])

@@ -1,0 +1,93 @@
+"""Training recipe: one dataclass per stage, the same recipe for every reducer.
+
+Values are defaults for the `default` profile; a profile overrides any of them through its `train` dict
+(nested by stage name: `{"encoder": {"steps": 20}, "adapt": {"batch": 4}}`), so the recipe is part of
+the profile's config and of every checkpoint's config hash.
+
+Stages (tokenbench/train/pipeline.py):
+    0 data       collect expert episodes with the simulator if the data directory is empty
+    1 encoder    perception pretraining (BEV occupancy at 2x the token grid + waypoints), then frozen
+    2 all_token  proxy LLM + projector + head on the driving task with all tokens, then frozen
+                 (with `--llm PATH`: the checkpoint is frozen from the start; projector + head only)
+    3 adapt      per reducer: projector + head + the reducer's own parameters, encoder and LLM frozen;
+                 same data, steps, batch, learning rate and seed for every reducer
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from tokenbench.profiles import Profile
+
+
+@dataclass(frozen=True)
+class DataRecipe:
+    tracks: tuple[str, ...] = ("tiny", "short", "long")  # tracks the expert is recorded on (stage 0)
+    episodes: int = 32  # per track: 2 cycles over its 16 routes
+    seed: int = 100  # seed offset of the first cycle (evaluation uses 0, 1, 2, ...)
+    noise: float = 0.05  # probability per step of a control-noise burst (recovery data)
+    heldout_every: int = 8  # every k-th episode (sorted by id) is held out for open-loop evaluation
+    sample_stride: int = 2  # a training sample every k-th step (neighbouring steps are near-duplicates)
+
+
+@dataclass(frozen=True)
+class OptimRecipe:
+    steps: int
+    batch: int
+    lr: float
+    weight_decay: float = 0.01
+    warmup: int = 30
+    clip: float = 1.0  # gradient-norm clip
+
+
+@dataclass(frozen=True)
+class PseudoLabelRecipe:
+    # Column means of the last decoder layer's attention (SToRM §III-C). Under the causal mask key j is
+    # seen by the queries i >= j only; "visible" divides each column sum by that count (mean over the
+    # queries that can see the key), "all" by the number of real queries (the paper's literal column mean,
+    # biased toward early = older frames). Heads are averaged first; padded text queries are excluded.
+    causal: str = "visible"
+    # "sum1": rescale each sample's visual labels to sum 1 (a distribution over the T*N visual tokens: the
+    # share the text took and the per-sample scale are removed, values stay ~1/(T*N) like raw attention,
+    # the scale the paper's lambda = 50 suits); "mean1": mean 1 per sample; "none": raw attention means.
+    normalise: str = "sum1"
+
+
+@dataclass(frozen=True)
+class Recipe:
+    seed: int = 0
+    data: DataRecipe = field(default_factory=DataRecipe)
+    encoder: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=400, batch=32, lr=2e-3))
+    encoder_bev_weight: float = 1.0  # L = L1(waypoints) + w * BCE(BEV occupancy)
+    all_token: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=300, batch=16, lr=1e-3))
+    adapt: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=150, batch=16, lr=1e-3))
+    adapt_samples: int = 2400  # stage 3 draws from this fixed subset (its pseudo-labels are cached)
+    eval_samples: int = 400  # held-out samples for the open-loop errors
+    pseudo: PseudoLabelRecipe = field(default_factory=PseudoLabelRecipe)
+    threads: int = 1  # torch threads per training process (shared 2-core machine)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def for_profile(profile: Profile) -> Recipe:
+        return apply_overrides(Recipe(), profile.train, "profile.train")
+
+
+def apply_overrides(obj: Any, overrides: dict[str, Any], where: str) -> Any:
+    """A copy of dataclass `obj` with nested `overrides`; unknown names are a ValueError naming them."""
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    changes: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if key not in fields:
+            raise ValueError(f"{where}: unknown recipe field {key!r} (known: {', '.join(fields)})")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            changes[key] = apply_overrides(current, value, f"{where}.{key}")
+        elif isinstance(current, tuple) and isinstance(value, list):
+            changes[key] = tuple(value)
+        else:
+            changes[key] = value
+    return dataclasses.replace(obj, **changes)

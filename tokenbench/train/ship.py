@@ -1,0 +1,70 @@
+"""Ship trained weights as package assets: `python -m tokenbench.train.ship SRC [--profile default]`.
+
+Copies every checkpoint of a weights directory (as `tokenbench train --out SRC` wrote it) into
+`tokenbench/assets/weights/<profile>/`, storing floating-point tensors as float16 to keep the package
+small (they are loaded back into the float32 model; the stored config hash is unchanged), together with
+the open-loop reports and a `config.json` naming the profile's config hash. Existing files are kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
+
+from tokenbench.profiles import get_profile
+
+from .checkpoints import atomic_write_text, read_meta
+from .pipeline import PACKAGED_WEIGHTS
+
+
+def ship(src: Path, profile: str = "default", dest: Path | None = None) -> Path:
+    prof = get_profile(profile)
+    src = Path(src)
+    dest = Path(dest) if dest is not None else PACKAGED_WEIGHTS / prof.name
+    for ckpt in sorted(src.rglob("*.safetensors")):
+        read_meta(ckpt)  # a tokenbench checkpoint, or this raises
+        out = dest / ckpt.relative_to(src)
+        if out.exists():
+            continue
+        with safe_open(str(ckpt), framework="pt") as fh:
+            header = fh.metadata()
+        tensors = {k: (v.half() if v.is_floating_point() else v) for k, v in load_file(str(ckpt)).items()}
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_suffix(".tmp")
+        save_file(tensors, str(tmp), metadata={**header, "stored_dtype": str(torch.float16)})
+        tmp.replace(out)
+        report = ckpt.with_suffix(".json")
+        if report.exists():
+            shutil.copyfile(report, out.with_suffix(".json"))
+    atomic_write_text(
+        dest / "config.json",
+        json.dumps(
+            {
+                "profile": prof.name,
+                "profile_config_hash": prof.config_hash(),
+                "stored_dtype": "float16",
+                "source": "tokenbench train --profile " + prof.name,
+            },
+            indent=1,
+        )
+        + "\n",
+    )
+    return dest
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("src", type=Path)
+    parser.add_argument("--profile", default="default")
+    args = parser.parse_args()
+    print(ship(args.src, args.profile))
+
+
+if __name__ == "__main__":
+    main()
