@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -156,17 +157,13 @@ class HiCom(Reducer):
         self,
         budget: int = 120,
         *,
-        dim: int = 256,
-        frames: int = 30,
-        tokens_per_frame: int = 100,
-        text_dim: int | None = None,
-        key_dim: int | None = None,
         grid: tuple[int, int] | None = None,
         local_share: float = 0.75,
         global_head_dim: int = 128,
+        **geometry: Any,
     ) -> None:
-        super().__init__(budget, dim=dim, frames=frames, tokens_per_frame=tokens_per_frame, text_dim=text_dim,
-                         key_dim=key_dim)
+        super().__init__(budget, **geometry)  # dim, frames, tokens_per_frame, text_dim, key_dim
+        dim, frames, tokens_per_frame = self.dim, self.frames, self.tokens_per_frame
         if grid is None:
             side = math.isqrt(tokens_per_frame)
             grid = (side, side) if side * side == tokens_per_frame else (1, tokens_per_frame)

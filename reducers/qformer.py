@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -213,20 +214,16 @@ class QFormer(Reducer):
         self,
         budget: int = 120,
         *,
-        dim: int = 256,
-        frames: int = 30,
-        tokens_per_frame: int = 100,
-        text_dim: int | None = None,
-        key_dim: int | None = None,
         hidden: int | None = None,
         layers: int = 2,
         head_dim: int = 64,
         ffn_ratio: int = 4,
         cross_attention_freq: int = 2,
         max_text_len: int = 64,
+        **geometry: Any,
     ) -> None:
-        super().__init__(budget, dim=dim, frames=frames, tokens_per_frame=tokens_per_frame, text_dim=text_dim,
-                         key_dim=key_dim)
+        super().__init__(budget, **geometry)  # dim, frames, tokens_per_frame, text_dim, key_dim
+        dim, frames = self.dim, self.frames
         cfg = QFormerConfig(min(dim, 128) if hidden is None else hidden, layers, head_dim, ffn_ratio,
                             cross_attention_freq, max_text_len)
         self.cfg = cfg

@@ -33,7 +33,7 @@ equations' matrices; Gumbel temperature 1.0 (hparam `temperature`).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 from torch import Tensor, nn
@@ -79,11 +79,6 @@ class SToRM(Reducer):
         self,
         budget: int = 120,
         *,
-        dim: int = 256,
-        frames: int = 30,
-        tokens_per_frame: int = 100,
-        text_dim: int | None = None,
-        key_dim: int | None = None,
         depth: int = 4,
         radius: int = 1,
         dilation: int = 2,
@@ -92,9 +87,10 @@ class SToRM(Reducer):
         score_weight: float = 50.0,
         transformer_head_dim: int = 64,
         transformer_ffn_ratio: int = 2,
+        **geometry: Any,
     ) -> None:
-        super().__init__(budget, dim=dim, frames=frames, tokens_per_frame=tokens_per_frame, text_dim=text_dim,
-                         key_dim=key_dim)
+        super().__init__(budget, **geometry)  # dim, frames, tokens_per_frame, text_dim, key_dim
+        dim, frames, tokens_per_frame = self.dim, self.frames, self.tokens_per_frame
         if score_weight < 0:
             raise ValueError(f"score_weight (lambda) must be >= 0, got {score_weight}")
         v = self.variant
