@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .api import frame_budgets
+from .api import Context, Reducer, frame_budgets
 
 ALLOCATIONS = ("frame", "global")
 # Added to norms before dividing: a zero key or token must give similarity 0, not NaN.
@@ -179,3 +179,28 @@ def reduce_in_groups(
 
 def _cat(parts: list[Tensor]) -> Tensor:
     return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+
+
+class GroupedReducer(Reducer):
+    """Base of the training-free reducers that run one pure `group_fn` per frame (or once over the whole
+    clip with allocation="global") through `reduce_in_groups`; a subclass sets `group_fn` (a staticmethod),
+    the `signals` it reads and which of them must be non-negative."""
+
+    group_fn: Callable[..., GroupResult]
+    non_negative: frozenset[str] = frozenset()
+
+    def __init__(self, budget: int = 120, *, allocation: str = "frame", **geometry: object) -> None:
+        super().__init__(budget, **geometry)
+        self.allocation = check_allocation(allocation)
+
+    def _reduce(self, tokens: Tensor, ctx: Context) -> Tensor:
+        inputs: dict[str, Tensor] = {}
+        for name in sorted(self.signals):
+            value = getattr(ctx, name)
+            check_signal_values(name, value, non_negative=name in self.non_negative)
+            inputs[name] = value.float() if name == "attn_received" else value
+        out, ctx.source_index, ctx.source_map = reduce_in_groups(
+            tokens, inputs, T=ctx.T, N=ctx.N, budget=self.budget, allocation=self.allocation,
+            group_fn=type(self).group_fn,
+        )
+        return out.to(tokens.dtype)

@@ -37,22 +37,20 @@ element's count never depends on another's. The budget is met as above (K - 1 + 
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import torch
 from torch import Tensor
 
 from ._ops import (
+    GroupedReducer,
     GroupResult,
     batched_gather,
-    check_allocation,
-    check_signal_values,
     descending_rank,
     l2_normalize,
-    reduce_in_groups,
     sorted_topk_indices,
 )
-from .api import Context, Reducer, frame_budgets
+from .api import frame_budgets
 from .registry import register
 
 NEIGHBOURS = 32  # k of the k-NN merge (clip_encoder.py line 156)
@@ -107,25 +105,10 @@ def prumerge_group(tokens: Tensor, signals: dict[str, Tensor], k: int) -> GroupR
 
 
 @register("prumerge")
-class PruMerge(Reducer):
+class PruMerge(GroupedReducer):
     signals: ClassVar[frozenset[str]] = frozenset({"attn_received", "keys"})
-    stochastic: ClassVar[bool] = False
-    learned: ClassVar[bool] = False
-
-    def __init__(
-        self, budget: int = 120, *, allocation: str = "frame", **geometry: Any
-    ) -> None:
-        super().__init__(budget, **geometry)
-        self.allocation = check_allocation(allocation)
-
-    def _reduce(self, tokens: Tensor, ctx: Context) -> Tensor:
-        check_signal_values("attn_received", ctx.attn_received, non_negative=True)
-        check_signal_values("keys", ctx.keys)
-        out, ctx.source_index, ctx.source_map = reduce_in_groups(
-            tokens, {"attn_received": ctx.attn_received.float(), "keys": ctx.keys}, T=ctx.T, N=ctx.N,
-            budget=self.budget, allocation=self.allocation, group_fn=prumerge_group,
-        )
-        return out.to(tokens.dtype)
+    non_negative: ClassVar[frozenset[str]] = frozenset({"attn_received"})
+    group_fn = staticmethod(prumerge_group)
 
     def macs(self, T: int, N: int, D: int) -> int:
         """Per group: key similarity (K-1) * n * Dk, and the merge as one [K, n] @ [n, D] product."""

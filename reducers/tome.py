@@ -36,20 +36,18 @@ Deviations from the official code, and why:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import torch
 from torch import Tensor
 
 from ._ops import (
+    GroupedReducer,
     GroupResult,
     batched_gather,
-    check_allocation,
-    check_signal_values,
     l2_normalize,
-    reduce_in_groups,
 )
-from .api import Context, Reducer, frame_budgets
+from .api import frame_budgets
 from .registry import register
 
 
@@ -146,24 +144,10 @@ def tome_group(tokens: Tensor, signals: dict[str, Tensor], k: int) -> GroupResul
 
 
 @register("tome")
-class ToMe(Reducer):
+class ToMe(GroupedReducer):
     signals: ClassVar[frozenset[str]] = frozenset({"keys"})
-    stochastic: ClassVar[bool] = False
-    learned: ClassVar[bool] = False
-
-    def __init__(
-        self, budget: int = 120, *, allocation: str = "frame", **geometry: Any
-    ) -> None:
-        super().__init__(budget, **geometry)
-        self.allocation = check_allocation(allocation)
-
-    def _reduce(self, tokens: Tensor, ctx: Context) -> Tensor:
-        check_signal_values("keys", ctx.keys)
-        out, ctx.source_index, ctx.source_map = reduce_in_groups(
-            tokens, {"keys": ctx.keys}, T=ctx.T, N=ctx.N, budget=self.budget,
-            allocation=self.allocation, group_fn=tome_group,
-        )
-        return out.to(tokens.dtype)
+    non_negative: ClassVar[frozenset[str]] = frozenset()
+    group_fn = staticmethod(tome_group)
 
     def macs(self, T: int, N: int, D: int) -> int:
         """Per group: the A x B similarity of every step, ceil(t/2) * floor(t/2) * Dk (the merges are

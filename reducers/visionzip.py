@@ -32,22 +32,20 @@ keys come from that same last layer. The split uses round-half-up of K*54/64 ins
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import torch
 from torch import Tensor
 
 from ._ops import (
+    GroupedReducer,
     GroupResult,
     batched_gather,
-    check_allocation,
-    check_signal_values,
     complement_indices,
     cosine_similarity,
-    reduce_in_groups,
     sorted_topk_indices,
 )
-from .api import Context, Reducer, frame_budgets
+from .api import frame_budgets
 from .registry import register
 
 DOMINANT_SHARE = 54 / 64  # README default: 54 dominant + 10 contextual
@@ -96,25 +94,10 @@ def visionzip_group(tokens: Tensor, signals: dict[str, Tensor], k: int) -> Group
 
 
 @register("visionzip")
-class VisionZip(Reducer):
+class VisionZip(GroupedReducer):
     signals: ClassVar[frozenset[str]] = frozenset({"attn_received", "keys"})
-    stochastic: ClassVar[bool] = False
-    learned: ClassVar[bool] = False
-
-    def __init__(
-        self, budget: int = 120, *, allocation: str = "frame", **geometry: Any
-    ) -> None:
-        super().__init__(budget, **geometry)
-        self.allocation = check_allocation(allocation)
-
-    def _reduce(self, tokens: Tensor, ctx: Context) -> Tensor:
-        check_signal_values("attn_received", ctx.attn_received, non_negative=True)
-        check_signal_values("keys", ctx.keys)
-        out, ctx.source_index, ctx.source_map = reduce_in_groups(
-            tokens, {"attn_received": ctx.attn_received.float(), "keys": ctx.keys}, T=ctx.T, N=ctx.N,
-            budget=self.budget, allocation=self.allocation, group_fn=visionzip_group,
-        )
-        return out.to(tokens.dtype)
+    non_negative: ClassVar[frozenset[str]] = frozenset({"attn_received"})
+    group_fn = staticmethod(visionzip_group)
 
     def macs(self, T: int, N: int, D: int) -> int:
         """Per group: member-to-target key similarity (R - c) * c * Dk, and the contextual tokens as one
