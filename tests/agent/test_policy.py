@@ -37,7 +37,7 @@ def weights(tmp_path_factory):
     root = tmp_path_factory.mktemp("agent")
     data = write_synthetic_episodes(root / "data", episodes=4, steps=16)
     return ensure_trained(
-        P, ["all", "random"], "adapt", data_dir=data, weights_dir=root / "w", progress=False
+        P, ["all", "random"], "finetune", data_dir=data, weights_dir=root / "w", progress=False
     )
 
 
@@ -46,8 +46,8 @@ class FakeRoute:
         self.track, self.id, self.seed = "tiny", rid, 7
 
 
-def drive(policy, route, steps=5, seed=0):
-    policy.reset(route)
+def drive(policy, route, steps=5, seed=0, episode_seed=0):
+    policy.reset(route, episode_seed=episode_seed)
     return np.stack([policy.act(o) for o in observations(steps, seed)])
 
 
@@ -67,6 +67,10 @@ def test_stochastic_reducer_is_seeded_per_route_and_step(weights):
     np.testing.assert_array_equal(drive(b, FakeRoute("r0")), first)
     other = build_model_policy("random", P.budget, profile=P, weights=weights, seed=4)
     assert not np.array_equal(drive(other, FakeRoute("r0")), first)
+    # another run of the same route (another seed offset, so another episode seed) draws differently
+    assert not np.array_equal(drive(a, FakeRoute("r0"), episode_seed=1101), first)
+    np.testing.assert_array_equal(drive(a, FakeRoute("r0"), episode_seed=1101),
+                                  drive(b, FakeRoute("r0"), episode_seed=1101))
 
 
 def test_missing_weights_and_bad_observations_are_clear_errors(weights):

@@ -21,7 +21,7 @@ def test_collect_train_and_drive_a_route(tmp_path):
     weights = ensure_trained(
         profile,
         ["all", "storm"],
-        "adapt",
+        "finetune",
         data_dir=tmp_path / "data",
         weights_dir=tmp_path / "w",
         progress=False,

@@ -31,7 +31,7 @@ REDUCERS = ["all", "random", "storm"]
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("smoke")
     data = write_synthetic_episodes(root / "data", episodes=4, steps=24)
-    weights = ensure_trained(P, REDUCERS, "adapt", data_dir=data, weights_dir=root / "w", progress=False)
+    weights = ensure_trained(P, REDUCERS, "finetune", data_dir=data, weights_dir=root / "w", progress=False)
     return data, weights
 
 
@@ -55,7 +55,7 @@ def test_finished_stages_are_skipped_and_never_rewritten(trained):
     data, w = trained
     files = sorted(w.rglob("*.safetensors"))
     before = {f: f.stat().st_mtime_ns for f in files}
-    assert ensure_trained(P, REDUCERS, "adapt", data_dir=data, weights_dir=w, progress=False) == w
+    assert ensure_trained(P, REDUCERS, "finetune", data_dir=data, weights_dir=w, progress=False) == w
     assert {f: f.stat().st_mtime_ns for f in files} == before
     with pytest.raises(CheckpointError, match="never overwritten"):
         save_checkpoint(files[0], {"x": torch.zeros(1)}, {"config_hash": "x"})
@@ -78,7 +78,7 @@ def test_checkpoint_from_another_config_is_refused(trained):
     with pytest.raises(CheckpointError, match="config hash"):
         build_mllm(changed, "storm", weights=w)
     with pytest.raises(CheckpointError, match="config hash"):
-        ensure_trained(changed, ["storm"], "adapt", data_dir=data, weights_dir=w, progress=False)
+        ensure_trained(changed, ["storm"], "finetune", data_dir=data, weights_dir=w, progress=False)
     # the encoder and all-token checkpoints do not depend on the adaptation recipe: still loadable
     assert build_mllm(changed, "all", weights=w).reducer.id == "all"
 
@@ -181,7 +181,7 @@ def test_hf_checkpoint_is_frozen_from_the_start(trained, tmp_path):
     w = ensure_trained(
         P,
         ["all", "random"],
-        "adapt",
+        "finetune",
         data_dir=data,
         weights_dir=tmp_path / "w",
         progress=False,

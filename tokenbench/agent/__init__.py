@@ -2,7 +2,7 @@
 
     from tokenbench.agent import build_model_policy
     policy = build_model_policy("storm", 120, profile="default")   # a tokenbench.sim Policy
-    policy.reset(route); waypoints = policy.act(observation)      # float32 [10, 2], ego frame
+    policy.reset(route, episode_seed); waypoints = policy.act(observation)      # float32 [10, 2], ego frame
 
 The simulator knows nothing of models and the model nothing of the simulator; the policy reads only the
 sensor fields of an Observation (rgb, bev, speed, instruction, step), never privileged state.

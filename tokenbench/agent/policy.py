@@ -5,8 +5,9 @@ through reducer -> projector -> LLM -> head, and the 10 ego-frame waypoints (WAY
 apart) go back to the simulator's PID path (tokenbench.control). The policy reads the sensor fields of
 the Observation only (rgb, bev, speed, instruction, step); `privileged` is never read.
 
-Stochastic reducers (e.g. `random`) get a torch.Generator seeded from (policy seed, route, step), so an
-episode's reductions do not depend on which process ran it or what it ran before.
+Stochastic reducers (e.g. `random`) get a torch.Generator seeded from (policy seed, route, episode seed,
+step), so an episode's reductions do not depend on which process ran it or what it ran before, and
+differ between the runs (seed offsets) of a route.
 """
 
 from __future__ import annotations
@@ -52,9 +53,9 @@ class ModelPolicy:
         self.name = name or (f"{red.id}@{red.budget}" if red.keeps_count else red.id)
         self._episode_seed = derive_seed(self.seed, "none")
 
-    def reset(self, route: Any = None) -> None:
+    def reset(self, route: Any = None, episode_seed: int = 0) -> None:
         self.driver.reset()
-        self._episode_seed = derive_seed(self.seed, route_key(route))
+        self._episode_seed = derive_seed(self.seed, route_key(route), int(episode_seed))
 
     def act(self, obs: Any) -> np.ndarray:
         rgb, bev = np.asarray(obs.rgb), np.asarray(obs.bev)
@@ -77,7 +78,7 @@ def build_model_policy(
     budget: int | None = None,
     *,
     profile: str | Profile = "default",
-    protocol: str = "adapt",
+    protocol: str = "finetune",
     weights: Path | str | None = None,
     llm: str | Path | None = None,
     device: str | torch.device = "cpu",

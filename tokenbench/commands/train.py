@@ -33,9 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--protocol",
-        default="adapt",
-        choices=("adapt", "plug"),
-        help="adapt: train projector + head (+ reducer) per reducer; plug: training-free reducers "
+        default="finetune",
+        choices=("finetune", "plug"),
+        help="finetune: train projector + head (+ reducer) per reducer; plug: training-free reducers "
         "on the all-token model (only the base stages are trained)",
     )
     p.add_argument("--budget", type=int, default=None, help="visual-token budget (default: the profile's)")
@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     budget = profile.budget if args.budget is None else args.budget
     print(f"weights: {root}")
     rows = [("all", all_token_path(root, tag))]
-    if args.protocol == "adapt":
+    if args.protocol == "finetune":
         rows += [(r, adapt_path(root, tag, r, budget)) for r in ids if r != "all"]
     print(f"{'model':<28} {'l1':>7} {'ade':>7} {'fde':>7}   (open loop, held-out episodes, metres)")
     for name, ckpt in rows:

@@ -1,6 +1,6 @@
 """`build_mllm`: assemble a DrivingMLLM for a profile, a reducer and an LLM, optionally with trained weights.
 
-    build_mllm("default", reducer="storm", budget=120, weights=DIR)   # trained model (adapt protocol)
+    build_mllm("default", reducer="storm", budget=120, weights=DIR)   # trained model (finetune protocol)
     build_mllm("default", reducer="tome", weights=DIR, protocol="plug")  # all-token model + ToMe, no training
     build_mllm(profile)                                                # randomly initialised (cost counting)
 
@@ -31,7 +31,7 @@ from .projector import Projector
 from .text import ASSET, HFTextTokenizer, SentencePieceTokenizer, TextTokenizer
 
 LLM_SIZES = ("base", "large")
-PROTOCOLS = ("adapt", "plug")
+PROTOCOLS = ("finetune", "plug")
 
 
 def resolve_profile(profile: str | Profile) -> Profile:
@@ -118,7 +118,7 @@ def build_mllm(
     weights: Path | str | None = None,
     llm_path: Path | str | None = None,
     *,
-    protocol: str = "adapt",
+    protocol: str = "finetune",
     llm_size: str = "base",
     seed: int = 0,
 ) -> DrivingMLLM:

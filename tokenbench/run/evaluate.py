@@ -176,10 +176,6 @@ def measure_cell_cost(evaluator: Any, reducer: str, budget: int) -> dict[str, An
 
 
 # --------------------------------------------------------------------------------------- the cost adapter
-# Our CLI calls the trained-in-the-loop protocol "finetune"; tokenbench.train and .model call it "adapt".
-PROTOCOL_NAMES = {"finetune": "adapt", "plug": "plug"}
-
-
 def measure_cost(profile: str, reducer: str, budget: int, device: str, threads: int) -> dict[str, Any]:
     """Cost of one policy step of `reducer` at `budget`, in SCHEMA cost column names.
 
@@ -262,11 +258,11 @@ class TokenbenchEvaluator:
         path = None
         reduced = [r for r in c.reducers if not c.keeps_all.get(r)]
         for budget in c.budgets if reduced else ():
-            path = train.ensure_trained(c.profile, reduced, PROTOCOL_NAMES[c.protocol], progress=progress,
+            path = train.ensure_trained(c.profile, reduced, c.protocol, progress=progress,
                                         budget=budget)
         if len(reduced) < len(c.reducers):  # the all-token reference
             path = train.ensure_trained(c.profile, [r for r in c.reducers if c.keeps_all.get(r)],
-                                        PROTOCOL_NAMES[c.protocol], progress=progress)
+                                        c.protocol, progress=progress)
         return {"weights": str(path) if path else "", "weights_hash": files_hash(path)}
 
     def _policy(self, reducer: str, budget: int) -> Any:
@@ -280,7 +276,7 @@ class TokenbenchEvaluator:
 
             weights = self.runtime.get("weights") or None
             self._policies[key] = agent.build_model_policy(
-                reducer, budget, profile=self.config.profile, protocol=PROTOCOL_NAMES[self.config.protocol],
+                reducer, budget, profile=self.config.profile, protocol=self.config.protocol,
                 weights=weights, device=self.config.device, seed=self.config.seed, train_missing=False,
             )
         return self._policies[key]

@@ -55,7 +55,7 @@ def run_route(route: Route, policy, *, seed_offset: int = 0, record: bool = Fals
         pid = WaypointController(controller)
         monitor = RouteMonitor(route.length_m, rules.timeout_s(world.free_flow_s), rules)
         monitor.start(world.s)
-        policy.reset(route)
+        policy.reset(route, episode_seed=world.traffic_seed)
         frames: dict[str, list] = {k: [] for k in ("rgb", "bev", "speed", "waypoints", "instruction_index",
                                                    "action", "pose")}
         texts: list[str] = []

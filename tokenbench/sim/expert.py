@@ -102,7 +102,7 @@ class ExpertPolicy:
         self.last_waypoints: np.ndarray | None = None
         self._held: dict[int, tuple[float, int]] = {}  # vehicle id -> (stop arc length, steps left)
 
-    def reset(self, route) -> None:
+    def reset(self, route, episode_seed: int = 0) -> None:
         self.last_waypoints = None
         self._held = {}
 

@@ -38,7 +38,9 @@ class Observation:
 class Policy(Protocol):
     privileged: bool
 
-    def reset(self, route: Route) -> None: ...
+    # `episode_seed` identifies the episode (the traffic seed of route + seed offset), so a stochastic
+    # policy can draw differently in every run of a route yet the same in a rerun of the same episode.
+    def reset(self, route: Route, episode_seed: int = 0) -> None: ...
 
     def act(self, obs: Observation) -> np.ndarray: ...
 
@@ -57,7 +59,7 @@ class StraightPolicy:
     def __init__(self) -> None:
         self.cruise: float | None = None
 
-    def reset(self, route: Route) -> None:
+    def reset(self, route: Route, episode_seed: int = 0) -> None:
         self.cruise = None
 
     def act(self, obs: Observation) -> np.ndarray:
@@ -70,7 +72,7 @@ class BrakePolicy:
     privileged = False
     name = "brake"
 
-    def reset(self, route: Route) -> None:
+    def reset(self, route: Route, episode_seed: int = 0) -> None:
         pass
 
     def act(self, obs: Observation) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Training the shared driving MLLM: stages, recipe, pseudo-labels, checkpoints, open-loop evaluation.
 
     from tokenbench.train import ensure_trained, weights_dir
-    root = ensure_trained("default", ["storm", "random"], "adapt")   # trains only what is missing
+    root = ensure_trained("default", ["storm", "random"], "finetune")   # trains only what is missing
     weights_dir("default")   # packaged weights if shipped, else $TOKENBENCH_HOME/<profile>
 
 See tokenbench/train/pipeline.py for the stages and docs/model.md for the recipe and the numbers.

@@ -1,6 +1,6 @@
 """Load trained weights into a DrivingMLLM, checking each checkpoint's config hash (safetensors only).
 
-protocol "adapt": encoder + all-token LLM, then the reducer's stage-3 checkpoint (projector, head and
+protocol "finetune": encoder + all-token LLM, then the reducer's stage-3 checkpoint (projector, head and
                   the reducer's parameters); for `all` the all-token model is the reducer's model.
 protocol "plug":  encoder + the all-token model (LLM, projector, head) with a training-free reducer
                   plugged in, no adaptation. A learned reducer cannot be plugged (it has no weights).
@@ -32,7 +32,7 @@ def _missing(path: Path, what: str, model: DrivingMLLM, root: Path) -> Checkpoin
     )
 
 
-def load_weights(model: DrivingMLLM, root: Path, protocol: str = "adapt") -> DrivingMLLM:
+def load_weights(model: DrivingMLLM, root: Path, protocol: str = "finetune") -> DrivingMLLM:
     recipe = Recipe.for_profile(model.profile)
     root = Path(root)
     enc = encoder_path(root)
@@ -55,7 +55,7 @@ def load_weights(model: DrivingMLLM, root: Path, protocol: str = "adapt") -> Dri
         if red.learned:
             raise CheckpointError(
                 f"reducer {red.id!r} is learned: it cannot be plugged in without training "
-                f"(use protocol 'adapt')"
+                f"(use protocol 'finetune')"
             )
         return model
     if not red.keeps_count:  # the identity reducer: its model is the all-token model

@@ -9,7 +9,8 @@
 Resumable at stage granularity: a stage whose checkpoint exists with the current config hash is skipped
 (never retrained, never overwritten); one with another hash is refused (CheckpointError). Encoder features
 and pseudo-labels are cached under <data>/cache/, keyed by the hash of what produced them. Stage 3 can
-run its reducers in several worker processes (`workers`), each with `recipe.threads` torch threads.
+run its reducers in several worker processes (`workers`), one torch thread each; the single-process
+stages use `recipe.threads` (0 = every core).
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ from .pseudo_labels import pseudo_labels
 from .recipe import Recipe
 
 PACKAGED_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "weights"
-PROTOCOLS = ("adapt", "plug")
+PROTOCOLS = ("finetune", "plug")
 
 
 def home() -> Path:
@@ -337,7 +338,7 @@ def missing_adapt(trainer: Trainer, ids: Sequence[str], budget: int) -> list[str
 def ensure_trained(
     profile: str | Profile,
     reducers: Sequence[str] = ("all",),
-    protocol: str = "adapt",
+    protocol: str = "finetune",
     *,
     data_dir: Path | str | None = None,
     weights_dir: Path | str | None = None,
@@ -346,8 +347,12 @@ def ensure_trained(
     llm: str | Path | None = None,
     llm_size: str = "base",
     workers: int = 1,
+    threads: int | None = None,
 ) -> Path:
-    """Train only what `reducers` under `protocol` still need; return the weights directory."""
+    """Train only what `reducers` under `protocol` still need; return the weights directory.
+
+    threads: torch threads of this process (None = the recipe's; its 0 = every core).
+    """
     prof = resolve_profile(profile)
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r} (choose {', '.join(PROTOCOLS)})")
@@ -357,17 +362,18 @@ def ensure_trained(
         if learned:
             raise ValueError(
                 f"protocol 'plug' runs training-free reducers only; {', '.join(learned)} "
-                f"are learned (use protocol 'adapt')"
+                f"are learned (use protocol 'finetune')"
             )
     budget = prof.budget if budget is None else int(budget)
     root = Path(weights_dir) if weights_dir is not None else default_weights_dir(prof)
     data = Path(data_dir) if data_dir is not None else default_data_dir(prof)
     trainer = Trainer(prof, root, data, llm, llm_size, progress)
     recipe = trainer.recipe
-    with torch_threads(recipe.threads):
+    n_threads = recipe.threads if threads is None else threads
+    with torch_threads(n_threads or os.cpu_count() or 1):
         need_enc = not is_finished(*trainer.encoder_ckpt())
         need_base = not is_finished(*trainer.all_token_ckpt())
-        todo = missing_adapt(trainer, ids, budget) if protocol == "adapt" else []
+        todo = missing_adapt(trainer, ids, budget) if protocol == "finetune" else []
         if not (need_enc or need_base or todo):
             return root
         start = time.perf_counter()
@@ -393,7 +399,7 @@ def _worker(args: tuple) -> None:
     ensure_trained(
         prof,
         ids,
-        "adapt",
+        "finetune",
         data_dir=data,
         weights_dir=root,
         progress=False,
@@ -401,17 +407,18 @@ def _worker(args: tuple) -> None:
         llm=llm,
         llm_size=llm_size,
         workers=1,
+        threads=1,
     )
 
 
 def run_workers(
     prof: Profile, todo: list[str], budget: int, root: Path, data: Path, llm, llm_size: str, workers: int
 ) -> None:
-    """Stage 3 in `workers` processes (round-robin split of the reducers; each trains its share)."""
+    """Stage 3 in `workers` processes, one reducer per task (a free worker takes the next one, so the
+    slow SToRM variants do not pile up in one process)."""
     import multiprocessing as mp
 
-    shares = [todo[i::workers] for i in range(workers)]
-    log(f"stage 3 in {workers} processes: " + "; ".join(",".join(s) for s in shares if s))
+    log(f"stage 3 in {workers} processes: {', '.join(todo)}")
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers) as pool:
-        pool.map(_worker, [(prof, s, budget, root, data, llm, llm_size) for s in shares if s])
+        pool.map(_worker, [(prof, [r], budget, root, data, llm, llm_size) for r in todo], chunksize=1)

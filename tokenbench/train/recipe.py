@@ -66,7 +66,9 @@ class Recipe:
     adapt_samples: int = 2400  # stage 3 draws from this fixed subset (its pseudo-labels are cached)
     eval_samples: int = 400  # held-out samples for the open-loop errors
     pseudo: PseudoLabelRecipe = field(default_factory=PseudoLabelRecipe)
-    threads: int = 1  # torch threads per training process (shared 2-core machine)
+    # torch threads of the single-process stages (1, 2, pseudo-labels); 0 = every core. Stage-3 worker
+    # processes (`--workers N`) use one thread each, so N workers never oversubscribe N cores.
+    threads: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
