@@ -162,21 +162,9 @@ def test_recipe_overrides_are_checked():
     assert Recipe.for_profile(P).adapt.steps == P.train["adapt"]["steps"]
 
 
-def test_hf_checkpoint_is_frozen_from_the_start(trained, tmp_path):
-    from transformers import AutoModelForCausalLM, LlamaConfig
-
+def test_hf_checkpoint_is_frozen_from_the_start(trained, tmp_path, tiny_hf_llm):
     data, _ = trained
-    conf = LlamaConfig(
-        vocab_size=512,
-        hidden_size=48,
-        num_hidden_layers=1,
-        num_attention_heads=4,
-        num_key_value_heads=2,
-        intermediate_size=96,
-        max_position_embeddings=512,
-    )
-    torch.manual_seed(0)
-    AutoModelForCausalLM.from_config(conf).save_pretrained(tmp_path / "llama")
+    tiny_hf_llm(tmp_path / "llama", "llama", layers=1)
     before = load_file(str(tmp_path / "llama" / "model.safetensors"))
     w = ensure_trained(
         P,

@@ -4,7 +4,6 @@ import copy
 
 import pytest
 import torch
-from transformers import AutoModelForCausalLM, Qwen2Config
 
 from tokenbench.model import build_mllm
 from tokenbench.model.llm import decoder_of
@@ -36,24 +35,10 @@ def eager_attention(model, frames, ids, mask):
     return out.attentions[-1].mean(dim=1), inputs
 
 
-def qwen2_path(tmp_path):
-    conf = Qwen2Config(
-        vocab_size=512,
-        hidden_size=48,
-        num_hidden_layers=2,
-        num_attention_heads=4,
-        num_key_value_heads=2,
-        intermediate_size=96,
-        max_position_embeddings=512,
-    )
-    torch.manual_seed(1)
-    AutoModelForCausalLM.from_config(conf).save_pretrained(tmp_path / "qwen2")
-    return tmp_path / "qwen2"
-
-
 @pytest.mark.parametrize("family", ["llama", "qwen2"])
-def test_hook_equals_eager_output_attentions(family, tmp_path):
-    model = build_mllm(P, "all", llm_path=qwen2_path(tmp_path) if family == "qwen2" else None)
+def test_hook_equals_eager_output_attentions(family, tmp_path, tiny_hf_llm):
+    qwen2 = tiny_hf_llm(tmp_path / "qwen2", "qwen2", seed=1) if family == "qwen2" else None
+    model = build_mllm(P, "all", llm_path=qwen2)
     assert model.llm.config._attn_implementation == "sdpa"
     frames = random_frames(model, 2)
     ids, mask = model.encode_text(["turn left at the next intersection", "go"])  # different lengths: padding
