@@ -43,11 +43,11 @@ if str(ROOT) not in sys.path:
 
 import torch  # noqa: E402
 
+from tokenbench.atomic import atomic_write_json  # noqa: E402
 from tokenbench.cost.backbones import BACKBONES, PaperBackbone  # noqa: E402
 from tokenbench.cost.memory import peak_tensor_bytes  # noqa: E402
 from tokenbench.cost.paper import TABLE_I  # noqa: E402
 from tokenbench.cost.projection import PAPER_TEXT_TOKENS  # noqa: E402
-from tokenbench.cost.results import write_json_atomic  # noqa: E402
 
 # Dry run: the same code path on CPU with the backbones shrunk (shapes only; no meaning in the numbers).
 _TINY_LLM = {"hidden_size": 64, "intermediate_size": 172, "num_hidden_layers": 2, "num_attention_heads": 4,
@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
                       **measure(llm, visual + text, device, warmup, iters, weights),
                       **paper_numbers(key, paper_visual)}
             data["results"].append(result)
-            write_json_atomic(args.out, data)
+            atomic_write_json(args.out, data)
             print(f"{key:15s} visual {visual:5d} + text {text}: {result['fps']:8.1f} FPS, "
                   f"peak {result['max_memory_allocated_gb']:.4f} GB ({result['memory_method']}) "
                   f"(paper: {result['paper_fps']} FPS, {result['paper_memory_gb']} GB)")

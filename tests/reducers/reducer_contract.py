@@ -147,3 +147,44 @@ def check_gradients(reducer_id: str, *, T: int, N: int, D: int, budget: int, see
         if param.requires_grad:
             assert param.grad is not None, f"{reducer_id}: no gradient reaches {name}"
             assert param.grad.abs().sum() > 0, f"{reducer_id}: gradient of {name} is all zero"
+
+
+# ---------------------------------------------------------------------------------------------- MAC counts
+def fvcore_macs(module: torch.nn.Module, *inputs: Tensor) -> int:
+    """fvcore's MAC count of module(*inputs), LayerNorm zeroed (reducers' `macs()` count matmuls only)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # fvcore's import-time deprecations, tracer warnings (top-k, checks)
+        from fvcore.nn import FlopCountAnalysis
+
+        fca = FlopCountAnalysis(module, inputs).set_op_handle("aten::layer_norm", lambda i, o: 0)
+        fca.unsupported_ops_warnings(False).uncalled_modules_warnings(False)
+        return int(fca.total())
+
+
+def text_context(
+    T: int, N: int, B: int = 2, L: int = 5, Dt: int = 12, real=(5, 3), seed: int = 0, **kw
+) -> Context:
+    """A Context with random instruction embeddings [B, L, Dt], right-padded mask (`real` tokens a row)."""
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.arange(L)[None, :] < torch.tensor(real)[:, None]
+    return Context(T=T, N=N, text_embeds=torch.randn(B, L, Dt, generator=g), text_mask=mask, **kw)
+
+
+class TextReduceCall(torch.nn.Module):
+    """Traceable wrapper: (tokens, text_embeds, text_mask) -> reducer.reduce(tokens, Context(T, N, text))."""
+
+    def __init__(self, reducer: Reducer, T: int, N: int) -> None:
+        super().__init__()
+        self.reducer, self.T, self.N = reducer, T, N  # a submodule, so tracing sees its parameters
+
+    def forward(self, x: Tensor, emb: Tensor, mask: Tensor) -> Tensor:
+        return self.reducer.reduce(x, Context(T=self.T, N=self.N, text_embeds=emb, text_mask=mask))
+
+
+def text_reducer_macs(reducer: Reducer, T: int, N: int, D: int, L: int) -> int:
+    """fvcore's count of one text-conditioned reduction, batch 1, L real instruction tokens."""
+    ctx = text_context(T, N, B=1, L=L, real=(L,))
+    call = TextReduceCall(reducer, T, N)
+    return fvcore_macs(call, torch.randn(1, T * N, D), ctx.text_embeds, ctx.text_mask)

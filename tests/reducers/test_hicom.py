@@ -1,29 +1,19 @@
 """HiCom: exact counts for any geometry, HiCom's balanced windows, instruction guidance, text mask, MACs."""
 
 import math
-import warnings
 
 import pytest
 import torch
+from reducer_contract import text_context, text_reducer_macs
 
 import reducers
 from reducers import Context
 from reducers.hicom import balanced_groups, local_window_index, plan_counts, sincos_3d
 
-with warnings.catch_warnings():
-    warnings.simplefilter("ignore")
-    from fvcore.nn import FlopCountAnalysis
-
 
 def make(T=3, N=9, D=16, budget=7, Dt=12, **kw):
     torch.manual_seed(0)
     return reducers.create("hicom", budget=budget, dim=D, frames=T, tokens_per_frame=N, text_dim=Dt, **kw)
-
-
-def text_ctx(T, N, B=2, L=5, Dt=12, real=(5, 3), seed=0, **kw):
-    g = torch.Generator().manual_seed(seed)
-    mask = torch.arange(L)[None, :] < torch.tensor(real)[:, None]
-    return Context(T=T, N=N, text_embeds=torch.randn(B, L, Dt, generator=g), text_mask=mask, **kw)
 
 
 def hicom_balance_divide(length, kernel):
@@ -47,25 +37,25 @@ def test_generic_contract():
     for T, N, D, budget in [(1, 4, 8, 3), (3, 9, 16, 7), (4, 16, 8, 64), (2, 25, 32, 5), (2, 4, 8, 1)]:
         r = make(T, N, D, budget)
         x = torch.randn(2, T * N, D)
-        ctx = text_ctx(T, N)
+        ctx = text_context(T, N)
         out = r.reduce(x, ctx)
         assert out.shape == (2, budget, D) and torch.isfinite(out).all()
         assert (ctx.source_index == -1).all() and ctx.source_map.shape == (2, budget, T * N)
         one = Context(T=T, N=N, text_embeds=ctx.text_embeds[1:], text_mask=ctx.text_mask[1:])
         torch.testing.assert_close(r.reduce(x[1:], one), out[1:], rtol=1e-5, atol=1e-5)
-        bf = r.to(torch.bfloat16).reduce(x.bfloat16(), text_ctx(T, N))
+        bf = r.to(torch.bfloat16).reduce(x.bfloat16(), text_context(T, N))
         assert bf.dtype == torch.bfloat16 and torch.isfinite(bf).all()
         r = make(T, N, D, budget)
-        ctx = text_ctx(T, N, training=True)
+        ctx = text_context(T, N, training=True)
         r.reduce(x, ctx).sum().backward()
         for name, p in r.named_parameters():
             assert p.grad is not None and torch.isfinite(p.grad).all(), name
     with pytest.raises(ValueError, match="text_embeds"):
         make().reduce(torch.randn(1, 27, 16), Context(T=3, N=9))
     with pytest.raises(ValueError, match="grid"):
-        make().reduce(torch.randn(1, 27, 16), text_ctx(3, 9, B=1, real=(5,), grid=(1, 9)))
+        make().reduce(torch.randn(1, 27, 16), text_context(3, 9, B=1, real=(5,), grid=(1, 9)))
     with pytest.raises(ValueError, match="built for"):
-        make().reduce(torch.randn(1, 18, 16), text_ctx(2, 9, B=1, real=(5,)))
+        make().reduce(torch.randn(1, 18, 16), text_context(2, 9, B=1, real=(5,)))
 
 
 def test_counts_sum_to_the_budget_for_any_geometry():
@@ -80,7 +70,7 @@ def test_counts_sum_to_the_budget_for_any_geometry():
                 assert p.n_local <= max(1, int(0.75 * budget))
                 assert local_window_index(T, grid, p.kt, p.ks).shape[0] == p.n_local
     r = make(4, 16, 8, 10)
-    assert r.reduce(torch.randn(1, 64, 8), text_ctx(4, 16, B=1, real=(5,))).shape == (1, 10, 8)
+    assert r.reduce(torch.randn(1, 64, 8), text_context(4, 16, B=1, real=(5,))).shape == (1, 10, 8)
 
 
 def test_balanced_groups_follow_hicom_and_cover_everything():
@@ -101,7 +91,7 @@ def test_local_tokens_see_only_their_window_and_follow_the_instruction():
     r = make(T, N, 16, budget, local_share=0.2)  # cap 2 local tokens: one 1 x 4 x 4 window per frame
     assert (r.plan.kt, r.plan.ks, r.plan.n_local) == (1, 4, 2)
     x = torch.randn(1, T * N, 16)
-    ctx = text_ctx(T, N, B=1, real=(5,))
+    ctx = text_context(T, N, B=1, real=(5,))
     out = r.reduce(x, ctx)
     y = x.clone()
     y[:, N:] += torch.randn(N, 16)  # frame 1 = local window 1
@@ -109,7 +99,7 @@ def test_local_tokens_see_only_their_window_and_follow_the_instruction():
     torch.testing.assert_close(out_y[:, 0], out[:, 0])
     assert not torch.allclose(out_y[:, 1], out[:, 1])
     assert not torch.allclose(out_y[:, 2:], out[:, 2:])  # global tokens see every frame
-    other = r.reduce(x, text_ctx(T, N, B=1, real=(5,), seed=3))
+    other = r.reduce(x, text_context(T, N, B=1, real=(5,), seed=3))
     assert not torch.allclose(other[:, :2], out[:, :2], atol=1e-4)  # local guided by the instruction
     assert not torch.allclose(other[:, 2:], out[:, 2:], atol=1e-4)  # global too (FiLM)
     assert not torch.allclose(out[0, 2], out[0, 3], atol=1e-4)  # global tokens are not all identical
@@ -118,7 +108,7 @@ def test_local_tokens_see_only_their_window_and_follow_the_instruction():
 def test_padded_text_positions_do_not_change_the_output():
     r = make()
     x = torch.randn(2, 27, 16)
-    ctx = text_ctx(3, 9, real=(5, 3))
+    ctx = text_context(3, 9, real=(5, 3))
     out = r.reduce(x, ctx)
     changed = ctx.text_embeds.clone()
     changed[1, 3:] = 100 * torch.randn(2, 12)
@@ -138,20 +128,5 @@ def test_position_code_is_the_sum_of_three_sincos_tables():
 def test_macs_equal_fvcore():
     T, N, D, budget, L = 3, 9, 16, 7, 5
     r = make(T, N, D, budget).eval()
-    ctx = text_ctx(T, N, B=1, L=L, real=(L,))
-
-    class Call(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.reducer = r  # a submodule, so tracing sees its parameters
-
-        def forward(self, x, emb, mask):
-            return self.reducer.reduce(x, Context(T=T, N=N, text_embeds=emb, text_mask=mask))
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        fca = FlopCountAnalysis(Call(), (torch.randn(1, T * N, D), ctx.text_embeds, ctx.text_mask))
-        fca.set_op_handle("aten::layer_norm", lambda i, o: 0)
-        fca.unsupported_ops_warnings(False).uncalled_modules_warnings(False)
-        counted = fca.total()
+    counted = text_reducer_macs(r, T, N, D, L)
     assert r.macs(T, N, D) == counted

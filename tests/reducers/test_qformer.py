@@ -1,29 +1,19 @@
 """Q-Former (LMDrive / InstructBLIP style): shapes, text mask, the instruction, per-frame queries, MACs."""
 
 import math
-import warnings
 
 import pytest
 import torch
+from reducer_contract import text_context, text_reducer_macs
 
 import reducers
 from reducers import Context
 from reducers.qformer import reassociated_cross_attention
 
-with warnings.catch_warnings():
-    warnings.simplefilter("ignore")
-    from fvcore.nn import FlopCountAnalysis
-
 
 def make(T=3, N=9, D=16, budget=7, Dt=12, **kw):
     torch.manual_seed(0)
     return reducers.create("qformer", budget=budget, dim=D, frames=T, tokens_per_frame=N, text_dim=Dt, **kw)
-
-
-def text_ctx(T, N, B=2, L=5, Dt=12, real=(5, 3), seed=0, **kw):
-    g = torch.Generator().manual_seed(seed)
-    mask = torch.arange(L)[None, :] < torch.tensor(real)[:, None]
-    return Context(T=T, N=N, text_embeds=torch.randn(B, L, Dt, generator=g), text_mask=mask, **kw)
 
 
 def test_generic_contract():
@@ -32,16 +22,16 @@ def test_generic_contract():
         r = make(T, N, D, budget)
         assert r.learned and r.signals == {"text_embeds", "text_mask"}
         x = torch.randn(2, T * N, D)
-        ctx = text_ctx(T, N)
+        ctx = text_context(T, N)
         out = r.reduce(x, ctx)
         assert out.shape == (2, budget, D) and torch.isfinite(out).all()
         assert (ctx.source_index == -1).all() and ctx.source_index.shape == (2, budget)
         one = Context(T=T, N=N, text_embeds=ctx.text_embeds[1:], text_mask=ctx.text_mask[1:])
         torch.testing.assert_close(r.reduce(x[1:], one), out[1:], rtol=1e-5, atol=1e-5)  # batch independence
-        bf = r.to(torch.bfloat16).reduce(x.bfloat16(), text_ctx(T, N))
+        bf = r.to(torch.bfloat16).reduce(x.bfloat16(), text_context(T, N))
         assert bf.dtype == torch.bfloat16 and torch.isfinite(bf).all()
     r = make()
-    ctx = text_ctx(3, 9, training=True)
+    ctx = text_context(3, 9, training=True)
     out = r.reduce(torch.randn(2, 27, 16), ctx)
     (out.sum() + sum(ctx.aux_losses.values())).backward()
     for name, p in r.named_parameters():
@@ -54,7 +44,7 @@ def test_bad_input_raises():
     with pytest.raises(ValueError, match="text_embeds"):
         r.reduce(x, Context(T=3, N=9))
     with pytest.raises(ValueError, match="built for"):
-        r.reduce(torch.randn(2, 36, 16), text_ctx(4, 9))
+        r.reduce(torch.randn(2, 36, 16), text_context(4, 9))
     ones = torch.ones(2, 5, dtype=torch.bool)
     with pytest.raises(ValueError, match="Dt=12"):
         r.reduce(x, Context(T=3, N=9, text_embeds=torch.randn(2, 5, 7), text_mask=ones))
@@ -63,13 +53,13 @@ def test_bad_input_raises():
     with pytest.raises(ValueError, match="bool"):
         r.reduce(x, Context(T=3, N=9, text_embeds=torch.randn(2, 5, 12), text_mask=torch.ones(2, 5)))
     with pytest.raises(ValueError, match="max_text_len"):
-        make(max_text_len=4).reduce(x, text_ctx(3, 9))
+        make(max_text_len=4).reduce(x, text_context(3, 9))
 
 
 def test_padded_text_positions_do_not_change_the_output():
     r = make()
     x = torch.randn(2, 27, 16)
-    ctx = text_ctx(3, 9, real=(5, 3))
+    ctx = text_context(3, 9, real=(5, 3))
     out = r.reduce(x, ctx)
     changed = ctx.text_embeds.clone()
     changed[1, 3:] = 100 * torch.randn(2, 12)  # sample 1 has 3 real tokens
@@ -83,8 +73,8 @@ def test_padded_text_positions_do_not_change_the_output():
 def test_instruction_changes_the_output():
     r = make()
     x = torch.randn(2, 27, 16)
-    a = r.reduce(x, text_ctx(3, 9, seed=0))
-    b = r.reduce(x, text_ctx(3, 9, seed=1))
+    a = r.reduce(x, text_context(3, 9, seed=0))
+    b = r.reduce(x, text_context(3, 9, seed=1))
     assert not torch.allclose(a, b, atol=1e-4)
 
 
@@ -92,7 +82,7 @@ def test_frames_are_independent_and_use_their_own_query_count():
     T, N, budget = 3, 9, 7  # per-frame queries 2, 2, 3
     r = make(T, N, 16, budget)
     x = torch.randn(1, T * N, 16)
-    ctx = text_ctx(T, N, B=1, real=(5,))
+    ctx = text_context(T, N, B=1, real=(5,))
     out = r.reduce(x, ctx)
     y = x.clone()
     y[:, N:2 * N] += torch.randn(N, 16)  # frame 1 only
@@ -127,20 +117,5 @@ def test_reassociated_cross_attention_equals_standard_attention():
 def test_macs_equal_fvcore(layers):
     T, N, D, budget, L = 3, 9, 16, 7, 5
     r = make(T, N, D, budget, layers=layers).eval()
-    ctx = text_ctx(T, N, B=1, L=L, real=(L,))
-
-    class Call(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.reducer = r  # a submodule, so tracing sees its parameters
-
-        def forward(self, x, emb, mask):
-            return self.reducer.reduce(x, Context(T=T, N=N, text_embeds=emb, text_mask=mask))
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        fca = FlopCountAnalysis(Call(), (torch.randn(1, T * N, D), ctx.text_embeds, ctx.text_mask))
-        fca.set_op_handle("aten::layer_norm", lambda i, o: 0)
-        fca.unsupported_ops_warnings(False).uncalled_modules_warnings(False)
-        counted = fca.total()
+    counted = text_reducer_macs(r, T, N, D, L)
     assert r.macs(T, N, D, text_len=L) == counted

@@ -1,10 +1,10 @@
 """SToRM MACs: the analytic `macs()` equals fvcore's count (LayerNorm handle zeroed: `macs()` counts matmul
 work only), and the paper-geometry numbers follow the storm-notes arithmetic."""
 
-import warnings
 
 import pytest
 import torch
+from reducer_contract import fvcore_macs
 
 import reducers
 from reducers import Context
@@ -15,18 +15,6 @@ from reducers.storm_predictor import (
     predictor_macs,
     predictor_parameters,
 )
-
-with warnings.catch_warnings():
-    warnings.simplefilter("ignore")  # fvcore's import-time torch.jit.script deprecation warnings
-    from fvcore.nn import FlopCountAnalysis
-
-
-def fvcore_macs(module, *inputs):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # tracer warnings (data-dependent checks, top-k)
-        fca = FlopCountAnalysis(module, inputs).set_op_handle("aten::layer_norm", lambda i, o: 0)
-        fca.unsupported_ops_warnings(False).uncalled_modules_warnings(False)
-        return fca.total()
 
 
 class ReduceCall(torch.nn.Module):

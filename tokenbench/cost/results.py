@@ -10,28 +10,12 @@ settings that differ).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
+from tokenbench.atomic import atomic_write_json
+
 VERSION = 1
-
-
-def write_json_atomic(path: Path, payload: dict[str, Any]) -> None:
-    """Write JSON to a temporary file in the same folder, fsync, then rename over `path`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=1, sort_keys=False, default=str)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 class ResultsFile:
@@ -83,4 +67,4 @@ class ResultsFile:
         if self.path is not None:
             payload = {"kind": self.kind, "version": VERSION, "settings": self.settings, "rows": self.rows}
             payload.update(self.extra)
-            write_json_atomic(self.path, payload)
+            atomic_write_json(self.path, payload)

@@ -20,7 +20,7 @@ from typing import Any
 
 import pandas as pd
 
-from .results import atomic_write_text
+from tokenbench.atomic import atomic_write_text
 
 COMPLEXITY_IDS = ("storm", "storm-nowindow", "storm-transformer", "storm-transformer-nowindow")
 COMPLEXITY_T = (2, 4, 8, 16, 30)  # up to the paper's T = 30

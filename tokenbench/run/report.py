@@ -21,9 +21,11 @@ from typing import Any
 
 import pandas as pd
 
+from tokenbench.atomic import atomic_write_text
+
 from . import paper_tables as paper
 from .grid import TRACKS
-from .results import INFRACTION_TYPES, atomic_write_text, read_results_csv
+from .results import INFRACTION_TYPES, read_results_csv
 
 TABLE1_IDS = ("all", "qformer", "storm")
 TABLE4_IDS = ("storm-transformer-nowindow", "storm-transformer", "storm-nowindow", "storm")

@@ -24,11 +24,12 @@ import io
 import json
 import math
 import os
-import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from tokenbench.atomic import atomic_write_text
 
 RUN_FORMAT = "tokenbench-run"
 RUN_FORMAT_VERSION = 1
@@ -137,22 +138,6 @@ class SchemaError(ValueError):
 
 
 # --------------------------------------------------------------------------------------- atomic files
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write a temp file in the same directory, fsync, os.replace: readers see old or new, never half."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 class JsonlLog:
     """An append-only JSON-lines log; every append is flushed and fsync'd before it returns."""
 

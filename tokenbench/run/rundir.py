@@ -12,9 +12,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tokenbench.atomic import atomic_write_text
+
 from ..errors import UsageError
 from .grid import RunConfig, identity_diff
-from .results import RUN_FORMAT, RUN_FORMAT_VERSION, JsonlLog, atomic_write_text
+from .results import RUN_FORMAT, RUN_FORMAT_VERSION, JsonlLog
 
 
 @dataclass(frozen=True)
