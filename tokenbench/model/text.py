@@ -24,6 +24,8 @@ import sentencepiece as spm
 import torch
 from torch import Tensor
 
+from tokenbench.atomic import atomic_write_bytes
+
 ASSET = Path(__file__).resolve().parent / "assets" / "instructions.model"
 PAD_ID, UNK_ID, BOS_ID, EOS_ID = 0, 1, 2, 3
 DEFAULT_VOCAB = 512  # 256 byte pieces + 4 specials + the bank's word pieces; = the proxy LLMs' vocab
@@ -114,10 +116,7 @@ def train_tokenizer(texts: Iterable[str], out: Path | str, vocab_size: int = DEF
         minloglevel=2,
     )
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp")
-    tmp.write_bytes(buf.getvalue())
-    tmp.replace(out)
+    atomic_write_bytes(out, buf.getvalue())
     return out
 
 

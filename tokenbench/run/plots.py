@@ -20,7 +20,7 @@ from typing import Any
 
 import pandas as pd
 
-from tokenbench.atomic import atomic_write_text
+from tokenbench.atomic import atomic_path, atomic_write_text
 
 COMPLEXITY_IDS = ("storm", "storm-nowindow", "storm-transformer", "storm-transformer-nowindow")
 COMPLEXITY_T = (2, 4, 8, 16, 30)  # up to the paper's T = 30
@@ -38,10 +38,8 @@ def _pyplot() -> Any:
 
 
 def _save(fig: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    tmp.replace(path)  # atomic: a reader never sees half a PNG
+    with atomic_path(path) as tmp:  # a reader never sees half a PNG
+        fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
 
 
 def pareto_front(points: list[tuple[float, float]]) -> list[tuple[float, float]]:

@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +39,8 @@ from typing import Any
 import numpy as np
 from safetensors import SafetensorError
 from safetensors.numpy import load_file, save_file
+
+from tokenbench.atomic import atomic_path, atomic_write_bytes
 
 from .spec import SENSORS, WAYPOINTS
 
@@ -98,22 +98,6 @@ def config_hash(config: dict[str, Any]) -> str:
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-atomic_write_bytes = _atomic_write_bytes  # public name for other writers (results records)
 
 
 def _sha256(path: Path) -> str:
@@ -159,17 +143,9 @@ def write_episode(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any
     if idx.min() < 0 or idx.max() >= n_instr:
         raise DatasetError(f"{path}: instruction_index out of range for {n_instr} instructions")
     meta = {**meta, "format_version": VERSION}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         save_file({k: np.ascontiguousarray(arrays[k]) for k in EPISODE_ARRAYS}, tmp,
                   metadata={"meta": json.dumps(meta)})
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; episodes are data for everyone
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return _sha256(path)
 
 
@@ -221,7 +197,7 @@ def write_manifest(manifest: Manifest) -> None:
     """Rewrite the manifest atomically (a crash leaves the previous version intact)."""
     data = {"format": FORMAT, "version": VERSION, "config": manifest.config,
             "config_hash": manifest.config_hash, "episodes": manifest.episodes}
-    _atomic_write_bytes(manifest.root / "manifest.json", (json.dumps(data, indent=1) + "\n").encode())
+    atomic_write_bytes(manifest.root / "manifest.json", (json.dumps(data, indent=1) + "\n").encode())
 
 
 def load_episodes(root: Path, verify: bool = True) -> list[Episode]:

@@ -15,8 +15,9 @@ from typing import Any
 
 from tqdm import tqdm
 
+from tokenbench.atomic import atomic_write_bytes
+
 from ..metrics import RouteResult, summarize_runs
-from .dataset import atomic_write_bytes
 from .episode import policy_name, run_route
 from .tracks import load_track, select_routes
 

@@ -28,6 +28,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 import reducers as reducer_lib
+from tokenbench.atomic import atomic_path, atomic_write_text
 from tokenbench.model.build import build_mllm, build_reducer, resolve_profile
 from tokenbench.model.mllm import DrivingMLLM
 from tokenbench.profiles import Profile
@@ -38,7 +39,6 @@ from .all_token import train_all_token
 from .checkpoints import (
     adapt_path,
     all_token_path,
-    atomic_write_text,
     encoder_path,
     is_finished,
     load_checkpoint,
@@ -197,12 +197,9 @@ class Trainer:
             else:
                 start = time.perf_counter()
                 bank = encode_store(self.base.encoder, store, progress=self.progress)
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(".tmp")
-                save_file(
-                    {"tokens": bank.tokens, "attn_received": bank.attn_received, "keys": bank.keys}, str(tmp)
-                )
-                tmp.replace(path)
+                tensors = {"tokens": bank.tokens, "attn_received": bank.attn_received, "keys": bank.keys}
+                with atomic_path(path) as tmp:
+                    save_file(tensors, tmp)
                 self.timings[f"encode features ({split})"] = time.perf_counter() - start
             if bank.tokens.shape[0] != len(store):
                 raise RuntimeError(
@@ -285,10 +282,8 @@ class Trainer:
                 ).float()
             )
         labels = torch.cat(out)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        save_file({"labels": labels}, str(tmp))
-        tmp.replace(path)
+        with atomic_path(path) as tmp:
+            save_file({"labels": labels}, tmp)
         self.timings["pseudo-labels"] = time.perf_counter() - start
         log(f"pseudo-labels for {len(samples)} samples in {time.perf_counter() - start:.0f} s")
         return labels

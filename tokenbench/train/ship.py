@@ -17,9 +17,10 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
+from tokenbench.atomic import atomic_path, atomic_write_text
 from tokenbench.profiles import get_profile
 
-from .checkpoints import atomic_write_text, read_meta
+from .checkpoints import read_meta
 from .pipeline import PACKAGED_WEIGHTS
 
 
@@ -35,10 +36,8 @@ def ship(src: Path, profile: str = "default", dest: Path | None = None) -> Path:
         with safe_open(str(ckpt), framework="pt") as fh:
             header = fh.metadata()
         tensors = {k: (v.half() if v.is_floating_point() else v) for k, v in load_file(str(ckpt)).items()}
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_suffix(".tmp")
-        save_file(tensors, str(tmp), metadata={**header, "stored_dtype": str(torch.float16)})
-        tmp.replace(out)
+        with atomic_path(out) as tmp:
+            save_file(tensors, tmp, metadata={**header, "stored_dtype": str(torch.float16)})
         report = ckpt.with_suffix(".json")
         if report.exists():
             shutil.copyfile(report, out.with_suffix(".json"))
