@@ -61,7 +61,7 @@ class Recipe:
     data: DataRecipe = field(default_factory=DataRecipe)
     encoder: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=400, batch=32, lr=2e-3))
     encoder_bev_weight: float = 1.0  # L = L1(waypoints) + w * BCE(BEV occupancy)
-    all_token: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=300, batch=16, lr=1e-3))
+    all_token: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=1200, batch=16, lr=1e-3))
     adapt: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=150, batch=16, lr=1e-3))
     adapt_samples: int = 2400  # stage 3 draws from this fixed subset (its pseudo-labels are cached)
     eval_samples: int = 400  # held-out samples for the open-loop errors
