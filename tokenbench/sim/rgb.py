@@ -24,18 +24,26 @@ _VIEW_MARGIN_M = 6.0
 
 
 class _NetworkView:
-    """Just enough of a RoadNetwork for `RoadGraphics.display` (it only iterates `graph`)."""
+    """Just enough of a RoadNetwork for `RoadGraphics.display`: it iterates `graph` and, from
+    highway-env 1.12.2, skips the lanes listed in `reversed_lane_indices` (the second copy of a
+    two-way lane). The view keeps only lanes to draw, so that set is empty here; `lane_boxes` has
+    already dropped the reversed copies, by their index in the full network."""
 
     def __init__(self, graph: dict):
         self.graph = graph
+        self.reversed_lane_indices: set = set()
 
 
 def lane_boxes(network) -> list[tuple[str, str, object, np.ndarray]]:
-    """(from, to, lane, [xmin, ymin, xmax, ymax]) for every lane, padded by half its width."""
+    """(from, to, lane, [xmin, ymin, xmax, ymax]) for every lane the renderer draws, padded by half
+    its width. Reversed copies of two-way lanes (highway-env >= 1.12.2 does not draw them) are left out."""
+    reversed_lanes = getattr(network, "reversed_lane_indices", set())
     boxes = []
     for _from, to_dict in network.graph.items():
         for _to, lanes in to_dict.items():
-            for lane in lanes:
+            for i, lane in enumerate(lanes):
+                if (_from, _to, i) in reversed_lanes:
+                    continue
                 ss = np.linspace(0.0, lane.length, max(2, int(lane.length // 2.0) + 2))
                 pts = np.array([lane.position(float(s), 0.0) for s in ss])
                 pad = lane.width_at(0.0) / 2 + 1.0
