@@ -35,8 +35,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--tracks", help="comma list of tiny,short,long (default: per profile, see docs/run.md)")
     p.add_argument("--runs", type=int,
                    help="runs per cell; run r uses traffic seed SEED + r (default: per profile)")
-    p.add_argument("--routes-per-track", help="drive only the first K routes of each track, or 'all' "
-                                               "(default: per profile)")
+    p.add_argument("--routes-per-track", help="drive K routes of each track, evenly spread over its "
+                                               "route file, or 'all' (default: per profile)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
     p.add_argument("--profile", default="default", choices=sorted(PROFILES),
                    help="model geometry (default: default)")

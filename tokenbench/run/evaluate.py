@@ -43,7 +43,7 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
-from .grid import Cell, RunConfig
+from .grid import Cell, RunConfig, spread_route_indices
 from .results import INFRACTION_TYPES
 
 REAL_EVALUATOR = "tokenbench"
@@ -282,7 +282,8 @@ class TokenbenchEvaluator:
         return self._policies[key]
 
     def route_ids(self, track: str) -> list[Any] | None:
-        """The first `routes_per_track` routes of the track (None = all), fixed, so runs are comparable."""
+        """`routes_per_track` routes spread over the track (grid.spread_route_indices; None = all), fixed,
+        so runs and reducers are comparable."""
         if track not in self._route_ids:
             k = self.config.routes_per_track
             if k is None:
@@ -294,7 +295,7 @@ class TokenbenchEvaluator:
                 if k > len(routes):
                     raise ValueError(f"--routes-per-track {k} exceeds the {len(routes)} routes of "
                                      f"track {track!r}")
-                self._route_ids[track] = [r.id for r in routes[:k]]
+                self._route_ids[track] = [routes[i].id for i in spread_route_indices(len(routes), k)]
         return self._route_ids[track]
 
     def drive(self, cell: Cell) -> list[dict[str, Any]]:

@@ -42,9 +42,26 @@ class GridDefaults:
 # The paper's default track is LangAuto-Long (SToRM §IV-A1) and it reports means over three runs.
 PROFILE_DEFAULTS: dict[str, GridDefaults] = {
     "smoke": GridDefaults(tracks=("tiny",), runs=1, routes_per_track=2),
-    "default": GridDefaults(tracks=("long",), runs=3, routes_per_track=2),
+    "default": GridDefaults(tracks=("long",), runs=3, routes_per_track=4),
     "paper": GridDefaults(tracks=("long", "short", "tiny"), runs=3, routes_per_track=None),
 }
+
+
+ROUTE_SELECTION = "spread"
+
+
+def spread_route_indices(n: int, k: int) -> list[int]:
+    """K of a track's N routes, evenly spread over its file order (first and last included).
+
+    Route files group routes by scenario kind (e.g. long: freeway chains, then roundabouts, then
+    intersections), so the first K would all be of one kind; a spread subset covers every kind the
+    track has. Fixed for a given (N, K): every reducer and run drives the same routes.
+    """
+    if not 1 <= k <= n:
+        raise ValueError(f"cannot pick {k} of {n} routes")
+    if k == 1:
+        return [0]
+    return [round(i * (n - 1) / (k - 1)) for i in range(k)]
 
 
 @dataclass(frozen=True)
@@ -59,7 +76,7 @@ class RunConfig:
     profile: str
     protocol: str
     device: str
-    routes_per_track: int | None  # None = every route of the track
+    routes_per_track: int | None  # None = every route of the track; else K spread over it (spread_route_indices)
     cost_threads: int
     evaluator: str  # "tokenbench" (the real pieces) or a "file.py:Class" test double
     # total tokens T*N of the profile: the budget given to reducers that keep every token
@@ -73,6 +90,10 @@ class RunConfig:
         data["budgets"] = list(self.budgets)
         data["tracks"] = list(self.tracks)
         data["keeps_all"] = dict(sorted(self.keeps_all.items()))
+        if self.routes_per_track is not None:
+            # Which K routes: an output directory made under the earlier "first K" rule hashes differently
+            # and is refused rather than resumed with other routes.
+            data["route_selection"] = ROUTE_SELECTION
         return data
 
     def config_hash(self) -> str:
@@ -129,7 +150,7 @@ def defaults_markdown() -> str:
     """PROFILE_DEFAULTS as a markdown table (rendered into docs/run.md)."""
     lines = ["| profile | tracks | runs | routes per track |", "|---|---|---|---|"]
     for name, d in PROFILE_DEFAULTS.items():
-        routes = "all" if d.routes_per_track is None else f"first {d.routes_per_track}"
+        routes = "all" if d.routes_per_track is None else f"{d.routes_per_track}, spread"
         lines.append(f"| `{name}` | {', '.join(d.tracks)} | {d.runs} | {routes} |")
     return "\n".join(lines) + "\n"
 
