@@ -76,7 +76,7 @@ class RunConfig:
     profile: str
     protocol: str
     device: str
-    routes_per_track: int | None  # None = every route of the track; else K spread over it (spread_route_indices)
+    routes_per_track: int | None  # None = every route; else K spread over it (spread_route_indices)
     cost_threads: int
     evaluator: str  # "tokenbench" (the real pieces) or a "file.py:Class" test double
     # total tokens T*N of the profile: the budget given to reducers that keep every token
