@@ -196,3 +196,29 @@ def test_shipped_float16_copies_load_with_the_same_hash(trained, tmp_path):
         load_file(str(adapt_path(dest, "proxy", "storm", P.budget)))["head.net.0.weight"].dtype
         == torch.float16
     )
+
+
+def test_what_the_shipped_weights_lack_is_trained_outside_the_package(trained, tmp_path, monkeypatch):
+    from tokenbench.train import is_packaged, pipeline
+    from tokenbench.train.ship import ship
+
+    data, w = trained
+    packaged = tmp_path / "assets" / "weights"
+    ship(w, "smoke", dest=packaged / "smoke")
+    monkeypatch.setattr(pipeline, "PACKAGED_WEIGHTS", packaged)
+    monkeypatch.setenv("TOKENBENCH_HOME", str(tmp_path / "home"))
+    shipped = {f: f.stat().st_mtime_ns for f in packaged.rglob("*") if f.is_file()}
+
+    # what the package has: used in place
+    assert ensure_trained(P, ["random"], "finetune", data_dir=data, progress=False) == packaged / "smoke"
+    # another budget: trained in the user's folder, beside a copy of the shipped checkpoints
+    root = ensure_trained(P, ["random"], "finetune", data_dir=data, progress=False, budget=10)
+    assert root == tmp_path / "home" / "smoke" and not is_packaged(root) and is_packaged(packaged / "smoke")
+    assert adapt_path(root, "proxy", "random", 10).is_file() and encoder_path(root).is_file()
+    assert {f: f.stat().st_mtime_ns for f in packaged.rglob("*") if f.is_file()} == shipped
+    assert not adapt_path(packaged / "smoke", "proxy", "random", 10).exists()
+    # asked again, nothing is retrained and the same folder answers
+    before = {f: f.stat().st_mtime_ns for f in root.rglob("*.safetensors")}
+    assert ensure_trained(P, ["random"], "finetune", data_dir=data, progress=False, budget=10) == root
+    assert {f: f.stat().st_mtime_ns for f in root.rglob("*.safetensors")} == before
+    build_mllm(P, "random", 10, weights=root)  # loads: the copy and the new checkpoint agree

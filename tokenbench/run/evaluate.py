@@ -255,14 +255,17 @@ class TokenbenchEvaluator:
         from .. import train
 
         c = self.config
-        path = None
+        paths = []
         reduced = [r for r in c.reducers if not c.keeps_all.get(r)]
         for budget in c.budgets if reduced else ():
-            path = train.ensure_trained(c.profile, reduced, c.protocol, progress=progress,
-                                        budget=budget)
+            paths.append(train.ensure_trained(c.profile, reduced, c.protocol, progress=progress,
+                                              budget=budget))
         if len(reduced) < len(c.reducers):  # the all-token reference
-            path = train.ensure_trained(c.profile, [r for r in c.reducers if c.keeps_all.get(r)],
-                                        c.protocol, progress=progress)
+            paths.append(train.ensure_trained(c.profile, [r for r in c.reducers if c.keeps_all.get(r)],
+                                              c.protocol, progress=progress))
+        # What the shipped weights lack is trained into the user's folder, which also holds a copy of
+        # them: that one folder then serves every cell.
+        path = next((p for p in paths if not train.is_packaged(p)), paths[-1] if paths else None)
         return {"weights": str(path) if path else "", "weights_hash": files_hash(path)}
 
     def _policy(self, reducer: str, budget: int) -> Any:

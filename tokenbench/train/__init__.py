@@ -3,6 +3,8 @@
     from tokenbench.train import ensure_trained, weights_dir
     root = ensure_trained("default", ["storm", "random"], "finetune")   # trains only what is missing
     weights_dir("default")   # packaged weights if shipped, else $TOKENBENCH_HOME/<profile>
+    # What the shipped weights lack (another budget, --llm) is trained in $TOKENBENCH_HOME/<profile>,
+    # beside a copy of them; ensure_trained returns that folder. The package folder is never written.
 
 See tokenbench/train/pipeline.py for the stages and docs/model.md for the recipe and the numbers.
 """
@@ -10,7 +12,7 @@ See tokenbench/train/pipeline.py for the stages and docs/model.md for the recipe
 from .checkpoints import CheckpointError
 from .pipeline import default_data_dir as data_dir
 from .pipeline import default_weights_dir as weights_dir
-from .pipeline import ensure_trained
+from .pipeline import ensure_trained, is_packaged
 from .recipe import Recipe
 
-__all__ = ["CheckpointError", "Recipe", "data_dir", "ensure_trained", "weights_dir"]
+__all__ = ["CheckpointError", "Recipe", "data_dir", "ensure_trained", "is_packaged", "weights_dir"]

@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -70,6 +71,28 @@ def default_weights_dir(profile: str | Profile) -> Path:
     if encoder_path(packaged).exists():
         return packaged
     return home() / prof.name
+
+
+def is_packaged(root: Path | str) -> bool:
+    """True for the package's own weights folder (tokenbench/assets/weights/...), which is never written."""
+    return Path(root).resolve().is_relative_to(PACKAGED_WEIGHTS.resolve())
+
+
+def user_weights_dir(profile: str | Profile, packaged: Path) -> Path:
+    """$TOKENBENCH_HOME/<profile>, holding a copy of every shipped file it lacks.
+
+    Training something the shipped weights do not cover (another budget, `--llm PATH`) happens here: the
+    package folder may be read-only, and it must keep only what was shipped. With the copy this folder
+    holds everything a run needs, so one weights directory serves the whole run. Existing files are kept
+    (their config hashes decide whether they are used).
+    """
+    dest = home() / resolve_profile(profile).name
+    for src in sorted(Path(packaged).rglob("*")):
+        out = dest / src.relative_to(packaged)
+        if src.is_file() and not out.exists():
+            with atomic_path(out) as tmp:
+                shutil.copyfile(src, tmp)
+    return dest
 
 
 def default_data_dir(profile: str | Profile) -> Path:
@@ -369,6 +392,12 @@ def ensure_trained(
         need_enc = not is_finished(*trainer.encoder_ckpt())
         need_base = not is_finished(*trainer.all_token_ckpt())
         todo = missing_adapt(trainer, ids, budget) if protocol == "finetune" else []
+        if (need_enc or need_base or todo) and is_packaged(root):
+            root = trainer.root = user_weights_dir(prof, root)
+            log(f"the shipped weights lack what this needs; training it in {root} (a copy of them plus it)")
+            need_enc = not is_finished(*trainer.encoder_ckpt())
+            need_base = not is_finished(*trainer.all_token_ckpt())
+            todo = missing_adapt(trainer, ids, budget) if protocol == "finetune" else []
         if not (need_enc or need_base or todo):
             return root
         start = time.perf_counter()
