@@ -94,6 +94,9 @@ def plot_budget_sweep(df: pd.DataFrame, track: str, path: Path) -> bool:
     for rid, group in means[means["budget"] == total].groupby("reducer", sort=False):
         ax.axhline(float(group["ds"].iloc[0]), ls=":", color="gray", label=f"{rid} ({total} tokens)")
     ax.set_xscale("log", base=2)
+    budgets = sorted(int(b) for b in swept["budget"].unique())
+    ax.set_xticks(budgets, labels=[str(b) for b in budgets])  # the swept budgets, not powers of 2
+    ax.minorticks_off()
     ax.set_xlabel("visual-token budget")
     ax.set_ylabel(f"DS (%), track {track}")
     ax.grid(True, alpha=0.3)
