@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import os
-from dataclasses import replace
 
 import numpy as np
 import torch
@@ -21,31 +20,23 @@ import torch
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 from tokenbench.agent import build_model_policy  # noqa: E402
+from tokenbench.sim.dagger import ExpertLabelledPolicy  # noqa: E402
 from tokenbench.sim.episode import run_route  # noqa: E402
-from tokenbench.sim.expert import ExpertPolicy  # noqa: E402
 from tokenbench.sim.tracks import load_track, select_routes  # noqa: E402
 
 SHOWN = [0, 4, 9]  # waypoints 1, 5, 10 (0.25 s, 1.25 s, 2.5 s ahead)
 
 
-class ModelWithExpertLog:
-    """Drives with `model`; logs what `expert` would output at the same observation."""
-
-    privileged = True  # the expert needs the world; the model is handed a copy without it
-
-    def __init__(self, model, expert: ExpertPolicy) -> None:
-        self.model, self.expert, self.name = model, expert, f"{model.name} (expert logged)"
-        self.log: list[tuple[int, float, str, np.ndarray, np.ndarray]] = []
+class ModelWithExpertLog(ExpertLabelledPolicy):
+    """Drives with the model; logs what the expert would output at the same observation."""
 
     def reset(self, route, episode_seed: int = 0) -> None:
-        self.model.reset(route, episode_seed=episode_seed)
-        self.expert.reset(route, episode_seed=episode_seed)
-        self.log = []
+        super().reset(route, episode_seed=episode_seed)
+        self.log: list[tuple[int, float, str, np.ndarray, np.ndarray]] = []
 
     def act(self, obs):
-        expert_wp = self.expert.act(obs)
-        model_wp = self.model.act(replace(obs, privileged=None))
-        self.log.append((obs.step, float(obs.speed), obs.instruction, model_wp[SHOWN], expert_wp[SHOWN]))
+        model_wp = super().act(obs)
+        self.log.append((obs.step, float(obs.speed), obs.instruction, model_wp[SHOWN], self.label[SHOWN]))
         return model_wp
 
 
@@ -68,7 +59,7 @@ def main() -> None:
     route = select_routes(load_track(args.track), [args.route], args.track)[0]
     model = build_model_policy(args.reducer, args.budget, profile=args.profile, weights=args.weights,
                                train_missing=False)
-    policy = ModelWithExpertLog(model, ExpertPolicy())
+    policy = ModelWithExpertLog(model)
     result = run_route(route, policy, seed_offset=args.seed)
     print(f"{'step':>4} {'speed':>5}  model wp1/5/10 | expert wp1/5/10  instruction")
     rows = policy.log[:: max(1, args.every)] + policy.log[-5:]

@@ -36,10 +36,13 @@ class CollectConfig:
     track: str
     seed: int = 0
     noise: float = 0.02
+    # who drives: "expert", or a name for the policy passed to `collect` (e.g. "dagger-<weights hash>",
+    # dagger.py), which is part of the config hash and prefixes the episode ids
+    agent: str = "expert"
 
     def to_dict(self) -> dict[str, Any]:
         routes_sha = hashlib.sha256(track_file(self.track).read_bytes()).hexdigest()[:16]
-        return {"track": self.track, "seed": self.seed, "noise": self.noise, "agent": "expert",
+        return {"track": self.track, "seed": self.seed, "noise": self.noise, "agent": self.agent,
                 "routes_sha256": routes_sha, "format_version": dataset.VERSION,
                 "sim_hz": SIM_HZ, "policy_hz": POLICY_HZ, "waypoints": WAYPOINTS, "waypoint_dt": WAYPOINT_DT,
                 "rgb_shape": list(SENSORS.rgb_shape), "bev_shape": list(SENSORS.bev_shape)}
@@ -52,7 +55,8 @@ def episode_plan(config: CollectConfig, episodes: int) -> list[tuple[str, Any, i
     for i in range(episodes):
         route = routes[i % len(routes)]
         offset = config.seed + i // len(routes)
-        plan.append((f"{config.track}-{i:05d}-{route.id}-s{offset}", route, offset))
+        prefix = config.track if config.agent == "expert" else f"{config.agent}-{config.track}"
+        plan.append((f"{prefix}-{i:05d}-{route.id}-s{offset}", route, offset))
     return plan
 
 
@@ -76,10 +80,17 @@ def open_manifest(out: Path, config: CollectConfig) -> dataset.Manifest:
     return manifest
 
 
-def collect(out: Path, config: CollectConfig, episodes: int, progress: bool = True) -> dataset.Manifest:
-    """Collect until the directory holds `episodes` episodes of this config; returns the manifest."""
+def collect(out: Path, config: CollectConfig, episodes: int, progress: bool = True,
+            policy=None) -> dataset.Manifest:
+    """Collect until the directory holds `episodes` episodes of this config; returns the manifest.
+
+    policy: who drives when `config.agent` is not "expert" (e.g. dagger.ExpertLabelledPolicy); its
+    recorded waypoints are its `label` when it sets one.
+    """
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    if (policy is None) != (config.agent == "expert"):
+        raise ValueError(f"collect: agent {config.agent!r} needs a policy exactly when it is not 'expert'")
     out = Path(out)
     manifest = open_manifest(out, config)
     done = manifest.ids()
@@ -88,7 +99,8 @@ def collect(out: Path, config: CollectConfig, episodes: int, progress: bool = Tr
     bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"collect {config.track}", unit="ep",
                disable=not progress)
     for eid, route, offset in todo:
-        result, episode = run_route(route, ExpertPolicy(), seed_offset=offset, record=True, noise=noise)
+        driver = ExpertPolicy() if policy is None else policy
+        result, episode = run_route(route, driver, seed_offset=offset, record=True, noise=noise)
         meta = {**episode.meta, "id": eid, "collection": manifest.config_hash}
         rel = f"episodes/{eid}.safetensors"
         sha = dataset.write_episode(out / rel, episode.arrays, meta)

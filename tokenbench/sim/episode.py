@@ -2,7 +2,8 @@
 
 `run_route(route, policy)` drives one route to its end (monitor termination) and returns a
 `RouteResult`; with `record=True` it also returns the episode as a `dataset.Episode` (arrays in the
-dataset.py format: rgb, bev, speed, waypoints = the policy's output, instruction_index, action = the
+dataset.py format: rgb, bev, speed, waypoints = the policy's output, or the `label` it sets during `act`
+when it has one (dagger.py: the expert's answer while a learner drives), instruction_index, action = the
 executed action, pose). `run_track` runs a track's routes in file order.
 
 Per policy step t: the sensors are read, the navigator picks the instruction text for the route
@@ -80,7 +81,8 @@ def run_route(route: Route, policy, *, seed_offset: int = 0, record: bool = Fals
                 frames["rgb"].append(rgb)
                 frames["bev"].append(bev)
                 frames["speed"].append(speed)
-                frames["waypoints"].append(waypoints)
+                label = getattr(policy, "label", None)
+                frames["waypoints"].append(waypoints if label is None else check_waypoints(label))
                 frames["instruction_index"].append(index[shown.text])
                 frames["action"].append(action)
                 frames["pose"].append(world.pose())
