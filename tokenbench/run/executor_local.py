@@ -124,9 +124,16 @@ def run_local(
         try:
             while pending or in_flight:
                 while pending and len(in_flight) < size and not broken:
-                    cell = pending.popleft()
-                    attempts[cell.cell_id] = attempts.get(cell.cell_id, 0) + 1
-                    in_flight[pool.submit(_run_cell, cell.to_dict(), attempts[cell.cell_id])] = cell
+                    cell = pending[0]
+                    attempt = attempts.get(cell.cell_id, 0) + 1
+                    try:
+                        future = pool.submit(_run_cell, cell.to_dict(), attempt)
+                    except BrokenProcessPool:  # a worker died since the last result: nothing ran
+                        broken = True
+                        break
+                    pending.popleft()
+                    attempts[cell.cell_id] = attempt
+                    in_flight[future] = cell
                 if not in_flight:
                     break
                 done, _ = wait(list(in_flight), return_when=FIRST_COMPLETED)
