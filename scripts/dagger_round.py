@@ -2,11 +2,14 @@
 
 The shipped all-token model drives every route of the recipe's tracks while the privileged expert
 labels each step (tokenbench.sim.dagger); the episodes are written in the dataset format beside the
-expert collection, so that `tokenbench train --data DIR` trains on both:
+expert collection, so that `tokenbench train --data DIR` trains on both (the commands below retrain
+stage 2 only, as the experiment in docs/model.md "Recipe history" did):
 
     python scripts/dagger_round.py --out data/dagger-exp     # writes data/dagger-exp/dagger-<track>/
     # data/dagger-exp/<track> -> the expert collection (symlinks made here, from --expert-data)
-    tokenbench train --profile default --data data/dagger-exp --out data/w-dagger --reducers all
+    mkdir -p data/w-dagger && cp tokenbench/assets/weights/default/encoder.* data/w-dagger/  # keep stage 1
+    tokenbench train --profile default --data data/dagger-exp --out data/w-dagger \
+        --protocol plug --reducers random
 
 Traffic seeds: offset --seed (default 102; the expert collection uses 100 and 101, evaluation 0, 1, 2).
 Resumable (tokenbench.sim.collect): a rerun skips finished episodes.
