@@ -62,6 +62,7 @@ _SMOKE_TRAIN: dict[str, Any] = {
     "data": {"tracks": ["tiny"], "episodes": 3, "heldout_every": 3, "sample_stride": 2},
     "encoder": {"steps": 4, "batch": 8, "warmup": 1},
     "all_token": {"steps": 4, "batch": 4, "warmup": 1},
+    "dagger": {"episodes": 1, "optim": {"steps": 3, "batch": 4, "warmup": 1}},
     "adapt": {"steps": 3, "batch": 4, "warmup": 1},
     "adapt_samples": 32,
     "eval_samples": 16,

@@ -222,3 +222,67 @@ def test_what_the_shipped_weights_lack_is_trained_outside_the_package(trained, t
     assert ensure_trained(P, ["random"], "finetune", data_dir=data, progress=False, budget=10) == root
     assert {f: f.stat().st_mtime_ns for f in root.rglob("*.safetensors")} == before
     build_mllm(P, "random", 10, weights=root)  # loads: the copy and the new checkpoint agree
+
+
+def test_dagger_round_trains_on_from_behaviour_cloning(trained):
+    from tokenbench.sim.dataset import read_manifest
+    from tokenbench.train.checkpoints import behaviour_cloning_path, read_meta
+    from tokenbench.train.pipeline import Trainer
+
+    data, w = trained
+    bc, final = behaviour_cloning_path(w, "proxy"), all_token_path(w, "proxy")
+    assert read_meta(bc)["stage"] == "behaviour-cloning" and read_meta(final)["stage"] == "all-token"
+    bc_w, final_w = load_file(str(bc)), load_file(str(final))
+    assert bc_w.keys() == final_w.keys()
+    assert any(not torch.equal(bc_w[k], final_w[k]) for k in bc_w)  # training went on
+    report = json.loads(report_path(final).read_text())
+    assert report["fit"]["steps"] == P.train["dagger"]["optim"]["steps"]
+    assert "tiny" in report["dagger_learner_ds"]
+
+    trainer = Trainer(P, w, data, None, "base", progress=False)
+    (collection,) = trainer.dagger_data()  # finished: nothing is collected again
+    manifest = read_manifest(collection)
+    assert len(manifest.episodes) == P.train["dagger"]["episodes"]
+    assert manifest.config["agent"] == trainer.dagger_dir().name and collection.parent.parent == data
+    # stage 3 trains on expert + DAgger samples; stage 0's episode list never includes the DAgger data
+    n_expert = len(trainer.store("train"))
+    frames = trainer.samples("train+dagger").frame_index
+    assert (frames >= n_expert).any() and (frames < n_expert).any()
+    assert len(trainer.bank("train+dagger")) == n_expert + len(trainer.store("dagger"))
+    from tokenbench.train.collect import episode_dirs
+
+    assert episode_dirs(data) == [data]
+
+
+def test_no_dagger_round_means_behaviour_cloning_is_stage_2(tmp_path):
+    from tokenbench.train.hashes import all_token_hash, behaviour_cloning_hash
+    from tokenbench.train.pipeline import Trainer
+
+    bc_only = dataclasses.replace(P, train={**P.train, "dagger": {"episodes": 0}})
+    trainer = Trainer(bc_only, tmp_path / "w", tmp_path / "data", None, "base", progress=False)
+    assert trainer.behaviour_cloning_ckpt() == trainer.all_token_ckpt()
+    assert trainer.adapt_split == "train"
+    recipe = Recipe.for_profile(bc_only)
+    assert all_token_hash(trainer.base, recipe) == behaviour_cloning_hash(trainer.base, recipe)
+    with_dagger = Recipe.for_profile(P)
+    assert all_token_hash(trainer.base, with_dagger) != behaviour_cloning_hash(trainer.base, with_dagger)
+
+
+def test_sample_and_feature_concatenation_shift_the_second_part():
+    from tokenbench.train.data import FeatureBank, SampleSet
+
+    def samples(first_frame: int, n: int, text: int = 4) -> SampleSet:
+        idx = torch.arange(first_frame, first_frame + n).unsqueeze(1).repeat(1, 2)
+        return SampleSet(idx, torch.zeros(n, 10, 2), torch.zeros(n, text, dtype=torch.long),
+                         torch.ones(n, text, dtype=torch.bool), ["x"] * n)
+
+    def bank(frames: int, value: float) -> FeatureBank:
+        zeros = torch.zeros(frames, 3)
+        return FeatureBank(torch.full((frames, 3, 2), value), zeros, zeros.unsqueeze(-1))
+
+    joined = SampleSet.concat(samples(0, 5), samples(0, 2), second_offset=5)
+    assert joined.frame_index[:, 0].tolist() == [0, 1, 2, 3, 4, 5, 6]
+    feats = FeatureBank.concat(bank(5, 0.0), bank(2, 1.0))
+    assert len(feats) == 7 and feats.window(joined.frame_index[-1:]).tokens.eq(1.0).all()
+    with pytest.raises(ValueError, match="text lengths"):
+        SampleSet.concat(samples(0, 2), samples(0, 2, text=5), 2)

@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     import reducers
     from tokenbench.profiles import get_profile
     from tokenbench.train import CheckpointError, ensure_trained
-    from tokenbench.train.checkpoints import adapt_path, all_token_path, report_path
+    from tokenbench.train.checkpoints import adapt_path, all_token_path, behaviour_cloning_path, report_path
 
     try:
         profile = get_profile(args.profile)
@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
     tag = build_mllm(profile, "all", llm_path=args.llm, llm_size=args.llm_size).llm_tag
     budget = profile.budget if args.budget is None else args.budget
     print(f"weights: {root}")
-    rows = [("all", all_token_path(root, tag))]
+    rows = [("all (before DAgger)", behaviour_cloning_path(root, tag)), ("all", all_token_path(root, tag))]
     if args.protocol == "finetune":
         rows += [(r, adapt_path(root, tag, r, budget)) for r in ids if r != "all"]
     print(f"{'model':<28} {'l1':>7} {'ade':>7} {'fde':>7}   (open loop, held-out episodes, metres)")

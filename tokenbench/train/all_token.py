@@ -16,12 +16,23 @@ from tokenbench.model.mllm import DrivingMLLM
 from .data import FeatureBank, SampleSet
 from .loop import FitReport, fit
 from .objective import driving_loss
-from .recipe import Recipe
+from .recipe import OptimRecipe, Recipe
 
 
 def train_all_token(
-    model: DrivingMLLM, bank: FeatureBank, samples: SampleSet, recipe: Recipe, progress: bool = True
+    model: DrivingMLLM,
+    bank: FeatureBank,
+    samples: SampleSet,
+    recipe: Recipe,
+    progress: bool = True,
+    optim: OptimRecipe | None = None,
+    desc: str = "stage 2: all-token",
 ) -> FitReport:
+    """Train the all-token model's LLM (proxy only), projector and head from their current values.
+
+    optim: the optimisation recipe (default recipe.all_token; the DAgger round passes recipe.dagger.optim
+    and continues from the behaviour-cloned weights).
+    """
     if model.reducer.keeps_count:
         raise ValueError(f"stage 2 trains the all-token model; got reducer {model.reducer.id!r}")
     torch.manual_seed(recipe.seed)
@@ -38,9 +49,9 @@ def train_all_token(
             params,
             lambda idx, step: driving_loss(model, bank, samples, idx, step, recipe.seed),
             len(samples),
-            recipe.all_token,
+            optim or recipe.all_token,
             recipe.seed,
-            "stage 2: all-token",
+            desc,
             progress,
         )
     finally:

@@ -4,6 +4,7 @@ Layout of a weights directory (one per profile; `tokenbench.train.weights_dir(pr
 
     encoder.safetensors  (+ encoder.json)                 stage 1: the perception-pretrained encoder
     <llm_tag>/all-token.safetensors  (+ .json)            stage 2: LLM (proxy only) + projector + head
+    <llm_tag>/all-token-bc.safetensors  (+ .json)         stage 2 before its DAgger round (training only)
     <llm_tag>/adapt/<reducer>@<budget>.safetensors (+ .json)  stage 3: projector + head + reducer params
 
 `llm_tag` is `proxy` (profile.llm), `proxy-large` (profile.llm_large) or `hf-<name>-<hash>` (`--llm PATH`).
@@ -41,6 +42,10 @@ def encoder_path(root: Path) -> Path:
 
 def all_token_path(root: Path, llm_tag: str) -> Path:
     return Path(root) / llm_tag / "all-token.safetensors"
+
+
+def behaviour_cloning_path(root: Path, llm_tag: str) -> Path:
+    return Path(root) / llm_tag / "all-token-bc.safetensors"
 
 
 def adapt_path(root: Path, llm_tag: str, reducer: str, budget: int) -> Path:

@@ -127,6 +127,23 @@ class SampleSet:
             instructions=texts,
         )
 
+    @staticmethod
+    def concat(first: SampleSet, second: SampleSet, second_offset: int) -> SampleSet:
+        """`first` then `second`, whose frame ids are shifted by `second_offset` (the frame count of the
+        bank `second` is appended to, FeatureBank.concat), with the same tokenizer and text length."""
+        if first.text_ids.shape[1] != second.text_ids.shape[1]:
+            raise ValueError(
+                f"cannot concatenate samples with text lengths {first.text_ids.shape[1]} "
+                f"and {second.text_ids.shape[1]}"
+            )
+        return SampleSet(
+            frame_index=torch.cat([first.frame_index, second.frame_index + int(second_offset)]),
+            target=torch.cat([first.target, second.target]),
+            text_ids=torch.cat([first.text_ids, second.text_ids]),
+            text_mask=torch.cat([first.text_mask, second.text_mask]),
+            instructions=first.instructions + second.instructions,
+        )
+
     def spread(self, count: int) -> SampleSet:
         """At most `count` samples evenly spread over the set (deterministic)."""
         if count >= len(self):
@@ -139,6 +156,18 @@ class FeatureBank:
     tokens: Tensor  # [F, N, D] float16
     attn_received: Tensor  # [F, N] float32
     keys: Tensor  # [F, N, Dk] float16
+
+    def __len__(self) -> int:
+        return int(self.tokens.shape[0])
+
+    @staticmethod
+    def concat(first: FeatureBank, second: FeatureBank) -> FeatureBank:
+        """Frames of `first`, then those of `second` (ids shifted by len(first))."""
+        return FeatureBank(
+            torch.cat([first.tokens, second.tokens]),
+            torch.cat([first.attn_received, second.attn_received]),
+            torch.cat([first.keys, second.keys]),
+        )
 
     def window(self, frame_index: Tensor) -> FrameTokens:
         """frame_index [B, T] -> FrameTokens [B, T*N, ...] (frame-major, oldest first), float32."""

@@ -1,7 +1,9 @@
 """Config hashes of the training stages: what each checkpoint depends on, and nothing more.
 
     encoder    geometry (D, grid) + encoder architecture + data / encoder recipe + seed
-    all-token  encoder hash + frames, stride, text length + LLM identity + tokenizer + all-token recipe
+    behaviour cloning  encoder hash + frames, stride, text length + LLM identity + tokenizer + all-token
+               recipe
+    all-token  behaviour-cloning hash + DAgger recipe (the same as behaviour cloning's with no DAgger)
     adapt      all-token hash + reducer id + budget + adaptation recipe (+ pseudo-label recipe for the
                reducers whose train_signals include pseudo_labels)
 
@@ -39,7 +41,8 @@ def encoder_hash(profile: Profile, recipe: Recipe) -> str:
     )
 
 
-def all_token_hash(model: DrivingMLLM, recipe: Recipe) -> str:
+def behaviour_cloning_hash(model: DrivingMLLM, recipe: Recipe) -> str:
+    """The all-token model trained on the expert's episodes only (stage 2 before its DAgger round)."""
     p = model.profile
     return config_hash(
         {
@@ -56,6 +59,20 @@ def all_token_hash(model: DrivingMLLM, recipe: Recipe) -> str:
             "seed": recipe.seed,
         }
     )
+
+
+def all_token_hash(model: DrivingMLLM, recipe: Recipe) -> str:
+    """The frozen all-token model every reducer builds on (after the DAgger round, if there is one)."""
+    bc = behaviour_cloning_hash(model, recipe)
+    if not uses_dagger(recipe):
+        return bc
+    return config_hash(
+        {"stage": "dagger", "behaviour_cloning": bc, "dagger": dataclasses.asdict(recipe.dagger)}
+    )
+
+
+def uses_dagger(recipe: Recipe) -> bool:
+    return recipe.dagger.episodes > 0
 
 
 def needs_pseudo_labels(reducer: reducers.Reducer) -> bool:

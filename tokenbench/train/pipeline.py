@@ -2,15 +2,20 @@
 
     stage 0  data        expert episodes (collected with the simulator if the data directory is empty)
     stage 1  encoder     perception pretraining, then frozen                 -> encoder.safetensors
-    stage 2  all-token   proxy LLM + projector + head, then frozen -> <llm>/all-token.safetensors
+    stage 2  all-token   proxy LLM + projector + head by behaviour cloning -> <llm>/all-token-bc.safetensors;
+             then the DAgger round: the cloned model drives the recipe's tracks while the expert labels
+             (<data>/dagger-<hash>/<track>/), training goes on over expert + DAgger samples, then frozen
+                                                      -> <llm>/all-token.safetensors
+             (with no DAgger round, recipe.dagger.episodes = 0, behaviour cloning writes all-token directly)
              pseudo-labels for the stage-3 samples (cached, shared by every reducer that trains on them)
     stage 3  adapt       per reducer: projector + head + reducer -> <llm>/adapt/<id>@<budget>.safetensors
+                         (on the samples the all-token model last trained on: expert + DAgger)
 
 Resumable at stage granularity: a stage whose checkpoint exists with the current config hash is skipped
 (never retrained, never overwritten); one with another hash is refused (CheckpointError). Encoder features
 and pseudo-labels are cached under <data>/cache/, keyed by the hash of what produced them. Stage 3 can
-run its reducers in several worker processes (`workers`), one torch thread each; the single-process
-stages use `recipe.threads` (0 = every core).
+run its reducers, and the DAgger collection its tracks, in several worker processes (`workers`), one
+torch thread each; the single-process stages use `recipe.threads` (0 = every core).
 """
 
 from __future__ import annotations
@@ -29,17 +34,22 @@ import torch
 from safetensors.torch import load_file, save_file
 
 import reducers as reducer_lib
+from tokenbench.agent import ModelPolicy
 from tokenbench.atomic import atomic_path, atomic_write_text
 from tokenbench.model.build import build_mllm, build_reducer, resolve_profile
 from tokenbench.model.mllm import DrivingMLLM
 from tokenbench.profiles import Profile
-from tokenbench.sim.dataset import config_hash
+from tokenbench.sim.collect import CollectConfig, collect
+from tokenbench.sim.dagger import ExpertLabelledPolicy
+from tokenbench.sim.dataset import config_hash, read_manifest
+from tokenbench.sim.tracks import load_track
 
 from .adapt import adapt_reducer
 from .all_token import train_all_token
 from .checkpoints import (
     adapt_path,
     all_token_path,
+    behaviour_cloning_path,
     encoder_path,
     is_finished,
     load_checkpoint,
@@ -52,7 +62,14 @@ from .collect import ensure_data, load_all
 from .data import FeatureBank, FrameStore, SampleSet, encode_store, split_episodes
 from .encoder_stage import pretrain_errors, train_encoder
 from .evaluate import open_loop_errors
-from .hashes import adapt_hash, all_token_hash, encoder_hash, needs_pseudo_labels
+from .hashes import (
+    adapt_hash,
+    all_token_hash,
+    behaviour_cloning_hash,
+    encoder_hash,
+    needs_pseudo_labels,
+    uses_dagger,
+)
 from .pseudo_labels import pseudo_labels
 from .recipe import Recipe
 
@@ -150,11 +167,24 @@ def write_report(checkpoint: Path, report: dict) -> None:
 class Trainer:
     """Holds what the stages share (profile, recipe, directories, data, the base model)."""
 
-    def __init__(self, profile: Profile, root: Path, data: Path, llm, llm_size: str, progress: bool) -> None:
+    def __init__(
+        self,
+        profile: Profile,
+        root: Path,
+        data: Path,
+        llm,
+        llm_size: str,
+        progress: bool,
+        workers: int = 1,
+    ) -> None:
         self.profile, self.root, self.data, self.progress = profile, root, data, progress
+        self.llm, self.llm_size, self.workers = llm, llm_size, workers
         self.recipe = Recipe.for_profile(profile)
         self.base = build_mllm(profile, "all", llm_path=llm, llm_size=llm_size, seed=self.recipe.seed)
+        # the samples the frozen all-token model last trained on; stage 3 and its pseudo-labels use them
+        self.adapt_split = "train+dagger" if uses_dagger(self.recipe) else "train"
         self._stores: tuple[FrameStore, FrameStore] | None = None
+        self._dagger_store: FrameStore | None = None
         self._banks: dict[str, FeatureBank] = {}
         self._samples: dict[str, SampleSet] = {}
         self.timings: dict[str, float] = {}
@@ -165,6 +195,12 @@ class Trainer:
 
     def all_token_ckpt(self) -> tuple[Path, str]:
         return all_token_path(self.root, self.base.llm_tag), all_token_hash(self.base, self.recipe)
+
+    def behaviour_cloning_ckpt(self) -> tuple[Path, str]:
+        if not uses_dagger(self.recipe):
+            return self.all_token_ckpt()  # behaviour cloning is the whole of stage 2
+        path = behaviour_cloning_path(self.root, self.base.llm_tag)
+        return path, behaviour_cloning_hash(self.base, self.recipe)
 
     def adapt_ckpt(self, model: DrivingMLLM) -> tuple[Path, str]:
         red = model.reducer
@@ -193,9 +229,24 @@ class Trainer:
             )
         return self._stores
 
+    def store(self, split: str) -> FrameStore:
+        """Frames of a split: "train" / "heldout" (expert episodes) or "dagger" (the DAgger episodes)."""
+        if split == "dagger":
+            if self._dagger_store is None:
+                self._dagger_store = FrameStore.from_episodes(load_all(self.dagger_data()))
+            return self._dagger_store
+        if split not in ("train", "heldout"):
+            raise ValueError(f"unknown split {split!r}")
+        return self.stores()[0 if split == "train" else 1]
+
     def samples(self, split: str) -> SampleSet:
+        """Samples of a split; "train+dagger" = the expert training samples, then the DAgger ones."""
+        if split == "train+dagger" and split not in self._samples:
+            self._samples[split] = SampleSet.concat(
+                self.samples("train"), self.samples("dagger"), len(self.store("train"))
+            )
         if split not in self._samples:
-            store = self.stores()[0 if split == "train" else 1]
+            store = self.store(split)
             p = self.profile
             s = SampleSet.build(
                 store,
@@ -205,15 +256,18 @@ class Trainer:
                 self.base.tokenizer,
                 p.text_tokens,
             )
-            self._samples[split] = s if split == "train" else s.spread(self.recipe.eval_samples)
+            self._samples[split] = s.spread(self.recipe.eval_samples) if split == "heldout" else s
         return self._samples[split]
 
     def bank(self, split: str) -> FeatureBank:
         """Frozen-encoder features of every frame of a split, cached under <data>/cache/."""
+        if split == "train+dagger" and split not in self._banks:
+            self._banks[split] = FeatureBank.concat(self.bank("train"), self.bank("dagger"))
         if split not in self._banks:
             _, ehash = self.encoder_ckpt()
-            path = self.data / "cache" / f"features-{ehash}-{split}.safetensors"
-            store = self.stores()[0 if split == "train" else 1]
+            name = split if split != "dagger" else self.dagger_dir().name
+            path = self.data / "cache" / f"features-{ehash}-{name}.safetensors"
+            store = self.store(split)
             if path.exists():
                 t = load_file(str(path))
                 bank = FeatureBank(t["tokens"], t["attn_received"], t["keys"])
@@ -249,34 +303,107 @@ class Trainer:
         log(f"stage 1 done in {fit.seconds:.0f} s; held-out {errors}")
 
     # ---------------------------------------------------------------- stage 2
+    def load_base(self, path: Path, chash: str) -> None:
+        """Load a stage-2 checkpoint (behaviour cloning or final) into the base model."""
+        tensors, _ = load_checkpoint(path, chash)
+        if self.base.llm_choice.is_proxy:
+            load_prefixed(self.base.llm, tensors, "llm", path)
+        load_prefixed(self.base.projector, tensors, "projector", path)
+        load_prefixed(self.base.head, tensors, "head", path)
+
+    def save_base(self, path: Path, chash: str, stage: str, report: dict) -> None:
+        tensors = {**prefixed(self.base.projector, "projector"), **prefixed(self.base.head, "head")}
+        if self.base.llm_choice.is_proxy:
+            tensors.update(prefixed(self.base.llm, "llm"))
+        save_checkpoint(path, tensors, self.meta(stage, chash, reducer="all"))
+        write_report(path, {"config_hash": chash, "reducer": "all", **report})
+
     def all_token(self) -> None:
         path, chash = self.all_token_ckpt()
         if is_finished(path, chash):
-            tensors, _ = load_checkpoint(path, chash)
-            if self.base.llm_choice.is_proxy:
-                load_prefixed(self.base.llm, tensors, "llm", path)
-            load_prefixed(self.base.projector, tensors, "projector", path)
-            load_prefixed(self.base.head, tensors, "head", path)
+            self.load_base(path, chash)
+            return
+        self.behaviour_cloning()
+        if uses_dagger(self.recipe):
+            self.dagger()
+
+    def behaviour_cloning(self) -> None:
+        path, chash = self.behaviour_cloning_ckpt()
+        if is_finished(path, chash):
+            self.load_base(path, chash)
             return
         samples = self.samples("train")
-        log(f"stage 2: all-token model ({self.base.llm_tag}) on {len(samples)} samples")
+        log(f"stage 2: all-token model ({self.base.llm_tag}) on {len(samples)} expert samples")
         fit = train_all_token(self.base, self.bank("train"), samples, self.recipe, self.progress)
         errors = open_loop_errors(
             self.base, self.bank("heldout"), self.samples("heldout"), seed=self.recipe.seed
         )
-        tensors = {**prefixed(self.base.projector, "projector"), **prefixed(self.base.head, "head")}
-        if self.base.llm_choice.is_proxy:
-            tensors.update(prefixed(self.base.llm, "llm"))
-        save_checkpoint(path, tensors, self.meta("all-token", chash, reducer="all"))
-        write_report(
-            path, {"config_hash": chash, "reducer": "all", "fit": fit.to_dict(), "open_loop": errors}
+        stage = "behaviour-cloning" if uses_dagger(self.recipe) else "all-token"
+        self.save_base(path, chash, stage, {"fit": fit.to_dict(), "open_loop": errors})
+        self.timings["stage 2 behaviour cloning"] = fit.seconds
+        log(f"stage 2 (behaviour cloning) done in {fit.seconds:.0f} s; open-loop {errors}")
+
+    # ---------------------------------------------------------------- stage 2: DAgger round
+    def dagger_dir(self) -> Path:
+        """<data>/dagger-<hash of the learner and the collection recipe>/: not a collection itself (its
+        tracks are its sub-directories), so stage 0's and stage 1's data never include it."""
+        d = self.recipe.dagger
+        key = {"learner": self.behaviour_cloning_ckpt()[1], "episodes": d.episodes, "seed": d.seed,
+               "noise": d.noise}
+        return self.data / f"dagger-{config_hash(key)[:12]}"
+
+    def dagger_config(self, track: str) -> CollectConfig:
+        d = self.recipe.dagger
+        return CollectConfig(track=track, seed=d.seed, noise=d.noise, agent=self.dagger_dir().name)
+
+    def dagger_data(self) -> list[Path]:
+        """The DAgger episodes, one collection per recipe track (collected here if missing: the
+        behaviour-cloned model drives, the expert labels every step). Resumable per episode."""
+        d = self.recipe.dagger
+        dirs = {track: self.dagger_dir() / track for track in self.recipe.data.tracks}
+        todo = [t for t, out in dirs.items() if len(read_manifest(out).episodes) < d.episodes]
+        if todo:
+            start = time.perf_counter()
+            log(
+                f"stage 2: DAgger collection, the behaviour-cloned model drives {d.episodes} episodes "
+                f"per track ({', '.join(todo)}; seed offsets from {d.seed}) into {self.dagger_dir()}"
+            )
+            if self.workers > 1 and len(todo) > 1:
+                self.behaviour_cloning()  # its checkpoint must be on disk for the workers
+                run_dagger_workers(self, todo)
+            else:
+                policy = ExpertLabelledPolicy(ModelPolicy(self.base, seed=self.recipe.seed))
+                for track in todo:
+                    collect(dirs[track], self.dagger_config(track), d.episodes, self.progress, policy=policy)
+            self.timings["stage 2 DAgger collection"] = time.perf_counter() - start
+        return list(dirs.values())
+
+    def dagger(self) -> None:
+        path, chash = self.all_token_ckpt()
+        dirs = self.dagger_data()
+        learner_ds = {p.name: mean_ds(read_manifest(p).episodes) for p in dirs}
+        samples = self.samples("train+dagger")
+        log(f"stage 2: DAgger round on {len(samples)} samples (expert + DAgger); learner DS {learner_ds}")
+        fit = train_all_token(
+            self.base,
+            self.bank("train+dagger"),
+            samples,
+            self.recipe,
+            self.progress,
+            optim=self.recipe.dagger.optim,
+            desc="stage 2: DAgger round",
         )
-        self.timings["stage 2 all-token"] = fit.seconds
-        log(f"stage 2 done in {fit.seconds:.0f} s; open-loop {errors}")
+        errors = open_loop_errors(
+            self.base, self.bank("heldout"), self.samples("heldout"), seed=self.recipe.seed
+        )
+        report = {"fit": fit.to_dict(), "open_loop": errors, "dagger_learner_ds": learner_ds}
+        self.save_base(path, chash, "all-token", report)
+        self.timings["stage 2 DAgger round"] = fit.seconds
+        log(f"stage 2 (DAgger round) done in {fit.seconds:.0f} s; open-loop {errors}")
 
     # ---------------------------------------------------------------- pseudo-labels
     def adapt_samples(self) -> SampleSet:
-        return self.samples("train").spread(self.recipe.adapt_samples)
+        return self.samples(self.adapt_split).spread(self.recipe.adapt_samples)
 
     def labels(self) -> torch.Tensor:
         """Pseudo-labels [S_adapt, T*N] of the stage-3 samples (one all-token pass each, cached)."""
@@ -289,7 +416,7 @@ class Trainer:
         from tqdm import tqdm
 
         start = time.perf_counter()
-        bank, out, batch = self.bank("train"), [], 16
+        bank, out, batch = self.bank(self.adapt_split), [], 16
         for s in tqdm(
             range(0, len(samples), batch), desc="pseudo-labels", disable=not self.progress, leave=False
         ):
@@ -319,7 +446,7 @@ class Trainer:
             return
         samples = self.adapt_samples()
         labels = self.labels() if needs_pseudo_labels(model.reducer) else None
-        fit = adapt_reducer(model, self.bank("train"), samples, self.recipe, labels, self.progress)
+        fit = adapt_reducer(model, self.bank(self.adapt_split), samples, self.recipe, labels, self.progress)
         errors = open_loop_errors(model, self.bank("heldout"), self.samples("heldout"), seed=self.recipe.seed)
         tensors = {
             **prefixed(model.projector, "projector"),
@@ -339,6 +466,10 @@ class Trainer:
         )
         self.timings[f"stage 3 {reducer}@{budget}"] = fit.seconds
         log(f"stage 3 {reducer}@{budget} done in {fit.seconds:.0f} s; open-loop {errors}")
+
+
+def mean_ds(episodes: list[dict]) -> float:
+    return round(sum(e["ds"] for e in episodes) / max(1, len(episodes)), 2)
 
 
 def missing_adapt(trainer: Trainer, ids: Sequence[str], budget: int) -> list[str]:
@@ -385,7 +516,7 @@ def ensure_trained(
     budget = prof.budget if budget is None else int(budget)
     root = Path(weights_dir) if weights_dir is not None else default_weights_dir(prof)
     data = Path(data_dir) if data_dir is not None else default_data_dir(prof)
-    trainer = Trainer(prof, root, data, llm, llm_size, progress)
+    trainer = Trainer(prof, root, data, llm, llm_size, progress, workers)
     recipe = trainer.recipe
     n_threads = recipe.threads if threads is None else threads
     with torch_threads(n_threads or os.cpu_count() or 1):
@@ -408,7 +539,8 @@ def ensure_trained(
         ):
             trainer.labels()
         if workers > 1 and len(todo) > 1:
-            trainer.bank("train"), trainer.bank("heldout")  # cache features before the workers start
+            # cache features before the workers start
+            trainer.bank(trainer.adapt_split), trainer.bank("heldout")
             run_workers(prof, todo, budget, root, data, llm, llm_size, workers)
         else:
             for rid in todo:
@@ -446,3 +578,33 @@ def run_workers(
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers) as pool:
         pool.map(_worker, [(prof, [r], budget, root, data, llm, llm_size) for r in todo], chunksize=1)
+
+
+def _dagger_worker(args: tuple) -> None:
+    prof, root, data, llm, llm_size, track = args
+    torch.set_num_threads(1)
+    trainer = Trainer(prof, root, data, llm, llm_size, progress=False)
+    trainer.encoder()
+    trainer.behaviour_cloning()  # finished: loads the checkpoint the main process wrote
+    policy = ExpertLabelledPolicy(ModelPolicy(trainer.base, seed=trainer.recipe.seed))
+    collect(
+        trainer.dagger_dir() / track,
+        trainer.dagger_config(track),
+        trainer.recipe.dagger.episodes,
+        progress=False,
+        policy=policy,
+    )
+
+
+def run_dagger_workers(trainer: Trainer, tracks: list[str]) -> None:
+    """The DAgger collection in `trainer.workers` processes, one track per task, longest track first
+    (so that the long track does not start last and run alone)."""
+    import multiprocessing as mp
+
+    def route_metres(track: str) -> float:
+        return sum(r.length_m for r in load_track(track))
+
+    order = sorted(tracks, key=route_metres, reverse=True)
+    args = [(trainer.profile, trainer.root, trainer.data, trainer.llm, trainer.llm_size, t) for t in order]
+    with mp.get_context("spawn").Pool(min(trainer.workers, len(order))) as pool:
+        pool.map(_dagger_worker, args, chunksize=1)

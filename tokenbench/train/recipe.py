@@ -7,7 +7,9 @@ the profile's config and of every checkpoint's config hash.
 Stages (tokenbench/train/pipeline.py):
     0 data       collect expert episodes with the simulator if the data directory is empty
     1 encoder    perception pretraining (BEV occupancy at 2x the token grid + waypoints), then frozen
-    2 all_token  proxy LLM + projector + head on the driving task with all tokens, then frozen
+    2 all_token  proxy LLM + projector + head on the driving task with all tokens (behaviour cloning),
+                 then a DAgger round (`dagger`: the cloned model drives, the expert labels, training goes
+                 on over expert + these episodes), then frozen
                  (with `--llm PATH`: the checkpoint is frozen from the start; projector + head only)
     3 adapt      per reducer: projector + head + the reducer's own parameters, encoder and LLM frozen;
                  same data, steps, batch, learning rate and seed for every reducer
@@ -43,6 +45,21 @@ class OptimRecipe:
 
 
 @dataclass(frozen=True)
+class DaggerRecipe:
+    # One DAgger round (Ross, Gordon & Bagnell 2011) after behaviour cloning: the cloned all-token model
+    # drives `episodes` episodes per recipe track (cycling over its routes; seed offsets from `seed`, apart
+    # from the expert data's and the evaluation's) while the privileged expert labels every step; the
+    # all-token model then trains on for `optim` over expert + DAgger samples. Why: the cloned policy
+    # never saw the states its own mistakes lead to (close behind a slower car) and did not brake there
+    # (docs/model.md "Recipe history"). Stage 3 trains every reducer on the same expert + DAgger samples.
+    # 0 episodes = behaviour cloning only.
+    episodes: int = 48  # per track: 3 cycles over its 16 routes
+    seed: int = 102
+    noise: float = 0.0  # the learner's own mistakes are the perturbation
+    optim: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=600, batch=16, lr=1e-3))
+
+
+@dataclass(frozen=True)
 class PseudoLabelRecipe:
     # Column means of the last decoder layer's attention (SToRM §III-C). Under the causal mask key j is
     # seen by the queries i >= j only; "visible" divides each column sum by that count (mean over the
@@ -62,6 +79,7 @@ class Recipe:
     encoder: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=400, batch=32, lr=2e-3))
     encoder_bev_weight: float = 1.0  # L = L1(waypoints) + w * BCE(BEV occupancy)
     all_token: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=1200, batch=16, lr=1e-3))
+    dagger: DaggerRecipe = field(default_factory=DaggerRecipe)
     adapt: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=150, batch=16, lr=1e-3))
     adapt_samples: int = 2400  # stage 3 draws from this fixed subset (its pseudo-labels are cached)
     eval_samples: int = 400  # held-out samples for the open-loop errors
