@@ -254,6 +254,24 @@ def test_dagger_round_trains_on_from_behaviour_cloning(trained):
     assert episode_dirs(data) == [data]
 
 
+def test_restarted_dagger_round_begins_at_the_initial_weights(trained):
+    from tokenbench.train.pipeline import Trainer
+
+    data, w = trained
+    trainer = Trainer(P, w, data, None, "base", progress=False)
+    trainer.encoder(), trainer.behaviour_cloning()
+    fresh = build_mllm(P, "all", seed=trainer.recipe.seed)
+    assert not torch.equal(trainer.base.head.net[0].weight, fresh.head.net[0].weight)
+    trainer.reinitialise_base()
+    for part in ("llm", "projector", "head"):
+        for (name, value), ref in zip(
+            getattr(trainer.base, part).state_dict().items(), getattr(fresh, part).state_dict().values()
+        ):
+            torch.testing.assert_close(value, ref, msg=f"{part}.{name}")
+    assert not torch.equal(trainer.base.encoder.state_dict()[next(iter(fresh.encoder.state_dict()))],
+                           next(iter(fresh.encoder.state_dict().values())))  # the trained encoder stays
+
+
 def test_no_dagger_round_means_behaviour_cloning_is_stage_2(tmp_path):
     from tokenbench.train.hashes import all_token_hash, behaviour_cloning_hash
     from tokenbench.train.pipeline import Trainer

@@ -30,8 +30,7 @@ def train_all_token(
 ) -> FitReport:
     """Train the all-token model's LLM (proxy only), projector and head from their current values.
 
-    optim: the optimisation recipe (default recipe.all_token; the DAgger round passes recipe.dagger.optim
-    and continues from the behaviour-cloned weights).
+    optim: the optimisation recipe (default recipe.all_token; the DAgger round passes recipe.dagger.optim).
     """
     if model.reducer.keeps_count:
         raise ValueError(f"stage 2 trains the all-token model; got reducer {model.reducer.id!r}")

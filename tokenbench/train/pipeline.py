@@ -378,12 +378,25 @@ class Trainer:
             self.timings["stage 2 DAgger collection"] = time.perf_counter() - start
         return list(dirs.values())
 
+    def reinitialise_base(self) -> None:
+        """LLM (proxy only), projector and head back to the seed's initial weights (what build_mllm
+        gives before stage 2); the frozen encoder is kept."""
+        fresh = build_mllm(
+            self.profile, "all", llm_path=self.llm, llm_size=self.llm_size, seed=self.recipe.seed
+        )
+        if self.base.llm_choice.is_proxy:
+            self.base.llm.load_state_dict(fresh.llm.state_dict())
+        self.base.projector.load_state_dict(fresh.projector.state_dict())
+        self.base.head.load_state_dict(fresh.head.state_dict())
+
     def dagger(self) -> None:
         path, chash = self.all_token_ckpt()
         dirs = self.dagger_data()
         learner_ds = {p.name: mean_ds(read_manifest(p).episodes) for p in dirs}
         samples = self.samples("train+dagger")
         log(f"stage 2: DAgger round on {len(samples)} samples (expert + DAgger); learner DS {learner_ds}")
+        if self.recipe.dagger.restart:
+            self.reinitialise_base()
         fit = train_all_token(
             self.base,
             self.bank("train+dagger"),

@@ -49,14 +49,18 @@ class DaggerRecipe:
     # One DAgger round (Ross, Gordon & Bagnell 2011) after behaviour cloning: the cloned all-token model
     # drives `episodes` episodes per recipe track (cycling over its routes; seed offsets from `seed`, apart
     # from the expert data's and the evaluation's) while the privileged expert labels every step; the
-    # all-token model then trains on for `optim` over expert + DAgger samples. Why: the cloned policy
-    # never saw the states its own mistakes lead to (close behind a slower car) and did not brake there
-    # (docs/model.md "Recipe history"). Stage 3 trains every reducer on the same expert + DAgger samples.
+    # all-token model is then trained for `optim` on the aggregate, expert + DAgger samples. Why: the
+    # cloned policy never saw the states its own mistakes lead to (close behind a slower car) and did not
+    # brake there (docs/model.md "Recipe history"). Stage 3 trains every reducer on the same aggregate.
     # 0 episodes = behaviour cloning only.
     episodes: int = 48  # per track: 3 cycles over its 16 routes
     seed: int = 102
     noise: float = 0.0  # the learner's own mistakes are the perturbation
-    optim: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=600, batch=16, lr=1e-3))
+    # True: train the aggregate from the seed's initial weights, as DAgger trains a new policy on the
+    # aggregated data (measured better than going on from the cloned weights for 600 steps: docs/model.md);
+    # False: go on from the cloned weights
+    restart: bool = True
+    optim: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=1200, batch=16, lr=1e-3))
 
 
 @dataclass(frozen=True)
