@@ -254,6 +254,28 @@ def test_dagger_round_trains_on_from_behaviour_cloning(trained):
     assert episode_dirs(data) == [data]
 
 
+def test_missing_dagger_data_is_recollected_by_the_cloned_model(trained, tmp_path):
+    import shutil
+
+    from tokenbench.sim.dataset import read_manifest
+    from tokenbench.train.pipeline import Trainer
+
+    data, w = trained
+    copy = tmp_path / "data"
+    shutil.copytree(data, copy)
+    trainer = Trainer(P, w, copy, None, "base", progress=False)
+    (original,) = [p for p in trainer.dagger_dir().iterdir()]
+    before = read_manifest(original).episodes
+    shutil.rmtree(trainer.dagger_dir())
+    trainer.encoder(), trainer.all_token()  # the final all-token model, as stage 3 of a new budget has it
+    final_head = trainer.base.head.net[0].weight.clone()
+    (collection,) = trainer.dagger_data()
+    after = read_manifest(collection).episodes
+    # the behaviour-cloned model drove again (same episodes), and the base still holds the final model
+    assert [(e["id"], e["steps"], e["ds"]) for e in after] == [(e["id"], e["steps"], e["ds"]) for e in before]
+    torch.testing.assert_close(trainer.base.head.net[0].weight, final_head)
+
+
 def test_restarted_dagger_round_begins_at_the_initial_weights(trained):
     from tokenbench.train.pipeline import Trainer
 

@@ -334,6 +334,7 @@ class Trainer:
             return
         samples = self.samples("train")
         log(f"stage 2: all-token model ({self.base.llm_tag}) on {len(samples)} expert samples")
+        self.reinitialise_base()  # from the seed's initial weights, whatever the base held
         fit = train_all_token(self.base, self.bank("train"), samples, self.recipe, self.progress)
         errors = open_loop_errors(
             self.base, self.bank("heldout"), self.samples("heldout"), seed=self.recipe.seed
@@ -368,15 +369,23 @@ class Trainer:
                 f"stage 2: DAgger collection, the behaviour-cloned model drives {d.episodes} episodes "
                 f"per track ({', '.join(todo)}; seed offsets from {d.seed}) into {self.dagger_dir()}"
             )
+            # The learner is always read from the behaviour-cloning checkpoint (the base model may hold
+            # the final all-token weights by now, e.g. when stage 3 of another budget needs the data).
+            if not is_finished(*self.behaviour_cloning_ckpt()):
+                self.behaviour_cloning()
+                if is_finished(*self.all_token_ckpt()):
+                    self.load_base(*self.all_token_ckpt())
             if self.workers > 1 and len(todo) > 1:
-                self.behaviour_cloning()  # its checkpoint must be on disk for the workers
                 run_dagger_workers(self, todo)
             else:
-                policy = ExpertLabelledPolicy(ModelPolicy(self.base, seed=self.recipe.seed))
                 for track in todo:
-                    collect(dirs[track], self.dagger_config(track), d.episodes, self.progress, policy=policy)
+                    collect_dagger_track(self.job(track), progress=self.progress)
             self.timings["stage 2 DAgger collection"] = time.perf_counter() - start
         return list(dirs.values())
+
+    def job(self, track: str) -> tuple:
+        """What a DAgger-collection process needs to rebuild this trainer for one track."""
+        return (self.profile, self.root, self.data, self.llm, self.llm_size, track)
 
     def reinitialise_base(self) -> None:
         """LLM (proxy only), projector and head back to the seed's initial weights (what build_mllm
@@ -593,20 +602,26 @@ def run_workers(
         pool.map(_worker, [(prof, [r], budget, root, data, llm, llm_size) for r in todo], chunksize=1)
 
 
-def _dagger_worker(args: tuple) -> None:
-    prof, root, data, llm, llm_size, track = args
-    torch.set_num_threads(1)
+def collect_dagger_track(job: tuple, progress: bool = False) -> None:
+    """One track's DAgger episodes: the behaviour-cloned model (read from its checkpoint) drives, the
+    expert labels. `job` = Trainer.job(track); runs in a worker process or in the trainer's own."""
+    prof, root, data, llm, llm_size, track = job
     trainer = Trainer(prof, root, data, llm, llm_size, progress=False)
     trainer.encoder()
-    trainer.behaviour_cloning()  # finished: loads the checkpoint the main process wrote
+    trainer.behaviour_cloning()  # finished: loads the checkpoint
     policy = ExpertLabelledPolicy(ModelPolicy(trainer.base, seed=trainer.recipe.seed))
     collect(
         trainer.dagger_dir() / track,
         trainer.dagger_config(track),
         trainer.recipe.dagger.episodes,
-        progress=False,
+        progress=progress,
         policy=policy,
     )
+
+
+def _dagger_worker(job: tuple) -> None:
+    torch.set_num_threads(1)
+    collect_dagger_track(job)
 
 
 def run_dagger_workers(trainer: Trainer, tracks: list[str]) -> None:
@@ -618,6 +633,5 @@ def run_dagger_workers(trainer: Trainer, tracks: list[str]) -> None:
         return sum(r.length_m for r in load_track(track))
 
     order = sorted(tracks, key=route_metres, reverse=True)
-    args = [(trainer.profile, trainer.root, trainer.data, trainer.llm, trainer.llm_size, t) for t in order]
     with mp.get_context("spawn").Pool(min(trainer.workers, len(order))) as pool:
-        pool.map(_dagger_worker, args, chunksize=1)
+        pool.map(_dagger_worker, [trainer.job(t) for t in order], chunksize=1)
