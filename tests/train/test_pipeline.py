@@ -326,3 +326,67 @@ def test_sample_and_feature_concatenation_shift_the_second_part():
     assert len(feats) == 7 and feats.window(joined.frame_index[-1:]).tokens.eq(1.0).all()
     with pytest.raises(ValueError, match="text lengths"):
         SampleSet.concat(samples(0, 2), samples(0, 2, text=5), 2)
+
+
+def test_dagger_collection_in_worker_processes_equals_one_process(trained, tmp_path):
+    """Episodes are spread over worker processes one per task; the manifest comes out in plan order
+    with the same episodes as a one-process collection."""
+    import shutil
+
+    from tokenbench.sim.dataset import read_manifest
+    from tokenbench.train.pipeline import Trainer
+
+    data, w = trained
+    three = dataclasses.replace(P, train={**P.train, "dagger": {**P.train["dagger"], "episodes": 3}})
+    manifests = []
+    for workers in (1, 2):
+        copy = tmp_path / f"data-{workers}"
+        shutil.copytree(data, copy, ignore=shutil.ignore_patterns("dagger-*"))
+        trainer = Trainer(three, w, copy, None, "base", progress=False, workers=workers)
+        trainer.encoder(), trainer.behaviour_cloning()
+        (collection,) = trainer.dagger_data()
+        manifests.append(read_manifest(collection).episodes)
+    one, two = manifests
+    assert len(one) == 3
+    def key(entries):
+        return [(e["id"], e["steps"], e["sha256"]) for e in entries]
+
+    assert key(one) == key(two)
+
+
+def test_dagger_round_draws_kind_balanced_batches(trained, tmp_path, monkeypatch):
+    import shutil
+
+    import tokenbench.train.all_token as all_token_module
+    from tokenbench.train.pipeline import Trainer
+
+    data, w = trained
+    root = tmp_path / "w"
+    shutil.copytree(w, root, ignore=shutil.ignore_patterns("all-token.*", "adapt"))
+    seen = []
+    real_fit = all_token_module.fit
+
+    def spy(*args, weights=None, **kwargs):
+        seen.append(weights)
+        return real_fit(*args, weights=weights, **kwargs)
+
+    monkeypatch.setattr(all_token_module, "fit", spy)
+    trainer = Trainer(P, root, data, None, "base", progress=False)
+    trainer.encoder(), trainer.all_token()  # behaviour cloning is finished: only the DAgger round trains
+    (weights,) = seen
+    samples = trainer.samples("train+dagger")
+    assert trainer.recipe.balance == "kind" and weights is not None and weights.shape == (len(samples),)
+    per_kind = {}
+    for k, wk in zip(samples.kinds, weights.tolist()):
+        per_kind[k] = per_kind.get(k, 0.0) + wk
+    assert all(v == pytest.approx(1 / len(per_kind)) for v in per_kind.values())
+
+
+def test_batch_balancing_enters_the_hashes_unless_uniform():
+    from tokenbench.train.hashes import adapt_hash, all_token_hash
+
+    model = build_mllm(P, "storm", seed=0)
+    kind = Recipe.for_profile(P)
+    none = dataclasses.replace(kind, balance="none")
+    assert all_token_hash(model, kind) != all_token_hash(model, none)
+    assert adapt_hash(model, kind) != adapt_hash(model, none)

@@ -80,6 +80,34 @@ def open_manifest(out: Path, config: CollectConfig) -> dataset.Manifest:
     return manifest
 
 
+def record_episode(out: Path, config: CollectConfig, item: tuple[str, Any, int], policy=None,
+                   collection: str = "") -> dict[str, Any]:
+    """Drive one planned episode (`episode_plan` item) and write its file; returns its manifest entry.
+
+    The manifest is not touched: `collect` (or a parent process gathering episodes from workers)
+    appends the entry, in plan order, once the file is written.
+    """
+    eid, route, offset = item
+    driver = ExpertPolicy() if policy is None else policy
+    result, episode = run_route(route, driver, seed_offset=offset, record=True,
+                                noise=NoiseConfig(probability=config.noise))
+    meta = {**episode.meta, "id": eid, "collection": collection}
+    rel = f"episodes/{eid}.safetensors"
+    sha = dataset.write_episode(Path(out) / rel, episode.arrays, meta)
+    return {"id": eid, "file": rel, "track": route.track, "route": route.id, "seed": offset,
+            "traffic_seed": result.traffic_seed, "steps": int(episode.steps), "sha256": sha, "ds": result.ds,
+            "termination": result.termination}
+
+
+def pending_episodes(out: Path, config: CollectConfig, episodes: int) -> tuple[dataset.Manifest, list]:
+    """The manifest (config-checked) and the plan items it does not list yet, in plan order."""
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    manifest = open_manifest(Path(out), config)
+    done = manifest.ids()
+    return manifest, [item for item in episode_plan(config, episodes) if item[0] not in done]
+
+
 def collect(out: Path, config: CollectConfig, episodes: int, progress: bool = True,
             policy=None) -> dataset.Manifest:
     """Collect until the directory holds `episodes` episodes of this config; returns the manifest.
@@ -87,29 +115,16 @@ def collect(out: Path, config: CollectConfig, episodes: int, progress: bool = Tr
     policy: who drives when `config.agent` is not "expert" (e.g. dagger.ExpertLabelledPolicy); its
     recorded waypoints are its `label` when it sets one.
     """
-    if episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {episodes}")
     if (policy is None) != (config.agent == "expert"):
         raise ValueError(f"collect: agent {config.agent!r} needs a policy exactly when it is not 'expert'")
-    out = Path(out)
-    manifest = open_manifest(out, config)
-    done = manifest.ids()
-    todo = [(eid, route, offset) for eid, route, offset in episode_plan(config, episodes) if eid not in done]
-    noise = NoiseConfig(probability=config.noise)
+    manifest, todo = pending_episodes(out, config, episodes)
     bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"collect {config.track}", unit="ep",
                disable=not progress)
-    for eid, route, offset in todo:
-        driver = ExpertPolicy() if policy is None else policy
-        result, episode = run_route(route, driver, seed_offset=offset, record=True, noise=noise)
-        meta = {**episode.meta, "id": eid, "collection": manifest.config_hash}
-        rel = f"episodes/{eid}.safetensors"
-        sha = dataset.write_episode(out / rel, episode.arrays, meta)
-        manifest.episodes.append({"id": eid, "file": rel, "track": route.track, "route": route.id,
-                                  "seed": offset, "traffic_seed": result.traffic_seed,
-                                  "steps": int(episode.steps), "sha256": sha, "ds": result.ds,
-                                  "termination": result.termination})
+    for item in todo:
+        entry = record_episode(out, config, item, policy, manifest.config_hash)
+        manifest.episodes.append(entry)
         dataset.write_manifest(manifest)
         bar.update(1)
-        bar.set_postfix(ds=f"{result.ds:.0f}")
+        bar.set_postfix(ds=f"{entry['ds']:.0f}")
     bar.close()
     return manifest

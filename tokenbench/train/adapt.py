@@ -13,6 +13,7 @@ from torch import Tensor
 
 from tokenbench.model.mllm import DrivingMLLM
 
+from .balance import sample_weights
 from .data import FeatureBank, SampleSet
 from .loop import FitReport, fit
 from .objective import driving_loss
@@ -49,6 +50,7 @@ def adapt_reducer(
             recipe.seed,
             f"stage 3: {red.id}@{red.budget}",
             progress,
+            weights=sample_weights(samples.kinds, recipe.balance),
         )
     finally:
         model.eval()

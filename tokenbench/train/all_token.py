@@ -9,6 +9,7 @@ start (as the paper freezes LLaVA / TinyLLaVA) and only the projector and head a
 from __future__ import annotations
 
 import torch
+from torch import Tensor
 
 from tokenbench.model.llm import freeze
 from tokenbench.model.mllm import DrivingMLLM
@@ -27,10 +28,13 @@ def train_all_token(
     progress: bool = True,
     optim: OptimRecipe | None = None,
     desc: str = "stage 2: all-token",
+    weights: Tensor | None = None,
 ) -> FitReport:
     """Train the all-token model's LLM (proxy only), projector and head from their current values.
 
     optim: the optimisation recipe (default recipe.all_token; the DAgger round passes recipe.dagger.optim).
+    weights: per-sample draw weights (None: uniform shuffled epochs, as behaviour cloning draws; the
+    DAgger round passes `balance.sample_weights(samples.kinds, recipe.balance)`).
     """
     if model.reducer.keeps_count:
         raise ValueError(f"stage 2 trains the all-token model; got reducer {model.reducer.id!r}")
@@ -52,6 +56,7 @@ def train_all_token(
             recipe.seed,
             desc,
             progress,
+            weights=weights,
         )
     finally:
         freeze(model.llm)

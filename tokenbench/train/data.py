@@ -4,7 +4,8 @@
                   uint8, speed [F], waypoints [F,10,2] (the expert's targets)
     SampleSet     one sample per (episode, step): frame_index [S, T] (global frame ids of the window,
                   `window_steps`: T frames frame_stride apart, replicated before step 0), target [S,10,2],
-                  text_ids / text_mask [S, L]
+                  text_ids / text_mask [S, L], and per sample the instruction text and its kind (the
+                  bank class of the text shown, misleading ones included: `balance.sample_weights`)
     FeatureBank   the frozen encoder's output for every frame: tokens [F,N,D] (float16 in memory),
                   attn_received [F,N], keys [F,N,Dk]; `window(frame_index [B,T])` -> FrameTokens [B,T*N,...]
 
@@ -15,7 +16,7 @@ evaluation and never trained on.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +85,14 @@ class SampleSet:
     text_ids: Tensor  # [S, L] long
     text_mask: Tensor  # [S, L] bool
     instructions: list[str]
+    # the instruction kind of each sample ("" where an episode records none, e.g. synthetic data)
+    kinds: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not self.kinds:
+            self.kinds = [""] * len(self.instructions)
+        if len(self.kinds) != len(self.instructions):
+            raise ValueError(f"{len(self.kinds)} kinds for {len(self.instructions)} instructions")
 
     def __len__(self) -> int:
         return int(self.frame_index.shape[0])
@@ -96,6 +105,7 @@ class SampleSet:
             self.text_ids[index],
             self.text_mask[index],
             [self.instructions[i] for i in idx],
+            [self.kinds[i] for i in idx],
         )
 
     @staticmethod
@@ -107,12 +117,15 @@ class SampleSet:
         tokenizer: TextTokenizer,
         text_tokens: int,
     ) -> SampleSet:
-        index, targets, texts = [], [], []
+        index, targets, texts, kinds = [], [], [], []
         for ep, offset in zip(store.episodes, store.offsets):
+            info = ep.meta.get("instruction_info") or []
             for step in range(0, ep.steps, max(1, sample_stride)):
                 index.append([offset + s for s in window_steps(step, frames, frame_stride)])
                 targets.append(store.waypoints[offset + step])
                 texts.append(ep.instruction_at(step))
+                shown = int(ep.arrays["instruction_index"][step])
+                kinds.append(str(info[shown].get("kind", "")) if shown < len(info) else "")
         if not index:
             raise ValueError("no samples: the episodes have no steps")
         unique = sorted(set(texts))
@@ -125,6 +138,7 @@ class SampleSet:
             text_ids=ids[rows],
             text_mask=mask[rows],
             instructions=texts,
+            kinds=kinds,
         )
 
     @staticmethod
@@ -142,6 +156,7 @@ class SampleSet:
             text_ids=torch.cat([first.text_ids, second.text_ids]),
             text_mask=torch.cat([first.text_mask, second.text_mask]),
             instructions=first.instructions + second.instructions,
+            kinds=first.kinds + second.kinds,
         )
 
     def spread(self, count: int) -> SampleSet:

@@ -6,6 +6,7 @@
     all-token  behaviour-cloning hash + DAgger recipe (the same as behaviour cloning's with no DAgger)
     adapt      all-token hash + reducer id + budget + adaptation recipe (+ pseudo-label recipe for the
                reducers whose train_signals include pseudo_labels)
+    (all-token with a DAgger round, and adapt: + the batch balancing, when it is not "none")
 
 So changing the adaptation recipe invalidates stage 3 only, and a stale checkpoint is refused rather
 than silently reused (tokenbench.train.checkpoints.check_hash).
@@ -68,6 +69,7 @@ def all_token_hash(model: DrivingMLLM, recipe: Recipe) -> str:
         return bc
     return config_hash(
         {"stage": "dagger", "behaviour_cloning": bc, "dagger": dataclasses.asdict(recipe.dagger)}
+        | balance_key(recipe)
     )
 
 
@@ -97,4 +99,11 @@ def adapt_hash(model: DrivingMLLM, recipe: Recipe) -> str:
             "samples": recipe.adapt_samples,
             "pseudo": dataclasses.asdict(recipe.pseudo) if needs_pseudo_labels(red) else None,
         }
+        | balance_key(recipe)
     )
+
+
+def balance_key(recipe: Recipe) -> dict:
+    """The batch balancing, hashed only when it is not the uniform "none": checkpoints trained before
+    the option existed (uniform batches) keep their hashes."""
+    return {} if recipe.balance == "none" else {"balance": recipe.balance}

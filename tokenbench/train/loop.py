@@ -40,11 +40,20 @@ def lr_factor(step: int, total: int, warmup: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
 
-def batches(n: int, batch: int, steps: int, seed: int) -> Iterable[Tensor]:
-    """`steps` index batches over range(n): shuffled epochs, seeded."""
+def batches(
+    n: int, batch: int, steps: int, seed: int, weights: Tensor | None = None
+) -> Iterable[Tensor]:
+    """`steps` index batches over range(n), seeded: shuffled epochs, or with `weights` [n] each batch
+    drawn with replacement in proportion to them (tokenbench.train.balance)."""
     if n < 1:
         raise ValueError("no training samples")
     g = torch.Generator().manual_seed(seed)
+    if weights is not None:
+        if tuple(weights.shape) != (n,) or not torch.isfinite(weights).all() or (weights < 0).any():
+            raise ValueError(f"weights must be [{n}] finite and non-negative, got {tuple(weights.shape)}")
+        for _ in range(steps):
+            yield torch.multinomial(weights, batch, replacement=True, generator=g)
+        return
     perm, pos = torch.randperm(n, generator=g), 0
     for _ in range(steps):
         if pos + batch > n:
@@ -61,8 +70,10 @@ def fit(
     seed: int,
     desc: str,
     progress: bool = True,
+    weights: Tensor | None = None,
 ) -> FitReport:
-    """Minimise loss_fn(batch_indices, step) over `recipe.steps` steps."""
+    """Minimise loss_fn(batch_indices, step) over `recipe.steps` steps (batches drawn by `weights`, if
+    given, see `batches`)."""
     from tqdm import tqdm
 
     params = [p for p in params if p.requires_grad]
@@ -73,7 +84,7 @@ def fit(
     losses: list[float] = []
     start = time.perf_counter()
     bar = tqdm(
-        batches(n_samples, recipe.batch, recipe.steps, seed),
+        batches(n_samples, recipe.batch, recipe.steps, seed, weights),
         total=recipe.steps,
         desc=desc,
         disable=not progress,

@@ -39,13 +39,13 @@ from tokenbench.atomic import atomic_path, atomic_write_text
 from tokenbench.model.build import build_mllm, build_reducer, resolve_profile
 from tokenbench.model.mllm import DrivingMLLM
 from tokenbench.profiles import Profile
-from tokenbench.sim.collect import CollectConfig, collect
+from tokenbench.sim.collect import CollectConfig, collect, episode_plan, pending_episodes, record_episode
 from tokenbench.sim.dagger import ExpertLabelledPolicy
-from tokenbench.sim.dataset import config_hash, read_manifest
-from tokenbench.sim.tracks import load_track
+from tokenbench.sim.dataset import config_hash, read_manifest, write_manifest
 
 from .adapt import adapt_reducer
 from .all_token import train_all_token
+from .balance import sample_weights
 from .checkpoints import (
     adapt_path,
     all_token_path,
@@ -375,7 +375,7 @@ class Trainer:
                 self.behaviour_cloning()
                 if is_finished(*self.all_token_ckpt()):
                     self.load_base(*self.all_token_ckpt())
-            if self.workers > 1 and len(todo) > 1:
+            if self.workers > 1:
                 run_dagger_workers(self, todo)
             else:
                 for track in todo:
@@ -414,6 +414,7 @@ class Trainer:
             self.progress,
             optim=self.recipe.dagger.optim,
             desc="stage 2: DAgger round",
+            weights=sample_weights(samples.kinds, self.recipe.balance),
         )
         errors = open_loop_errors(
             self.base, self.bank("heldout"), self.samples("heldout"), seed=self.recipe.seed
@@ -619,19 +620,60 @@ def collect_dagger_track(job: tuple, progress: bool = False) -> None:
     )
 
 
-def _dagger_worker(job: tuple) -> None:
+_LEARNER: list = []  # [(job, (trainer, policy))]: the one learner of this worker process
+
+
+def _learner(job: tuple) -> tuple[Trainer, ExpertLabelledPolicy]:
+    """A worker process's trainer and DAgger policy, built once per process (job = Trainer.job(...)[:5])."""
+    if not _LEARNER or _LEARNER[0][0] != job:
+        trainer = Trainer(*job, progress=False)
+        trainer.encoder()
+        trainer.behaviour_cloning()  # finished: loads the checkpoint
+        policy = ExpertLabelledPolicy(ModelPolicy(trainer.base, seed=trainer.recipe.seed))
+        _LEARNER[:] = [(job, (trainer, policy))]
+    return _LEARNER[0][1]
+
+
+def _dagger_episode(task: tuple) -> tuple[str, str, dict]:
+    """One DAgger episode in a worker process: (job, track, plan index, collection hash) -> its entry."""
+    job, track, index, collection = task
     torch.set_num_threads(1)
-    collect_dagger_track(job)
+    trainer, policy = _learner(job)
+    config = trainer.dagger_config(track)
+    item = episode_plan(config, trainer.recipe.dagger.episodes)[index]
+    return track, item[0], record_episode(trainer.dagger_dir() / track, config, item, policy, collection)
 
 
 def run_dagger_workers(trainer: Trainer, tracks: list[str]) -> None:
-    """The DAgger collection in `trainer.workers` processes, one track per task, longest track first
-    (so that the long track does not start last and run alone)."""
+    """The DAgger collection in `trainer.workers` processes, one episode per task, the longest routes
+    first (so that no long episode starts last and runs alone). The parent appends each track's entries
+    to its manifest in plan order as they become contiguous, so the manifest (and hence the frame order
+    of the data) is the same as a one-process collection's, and a killed run loses only the episodes
+    in flight or finished out of order."""
     import multiprocessing as mp
 
-    def route_metres(track: str) -> float:
-        return sum(r.length_m for r in load_track(track))
+    from tqdm import tqdm
 
-    order = sorted(tracks, key=route_metres, reverse=True)
-    with mp.get_context("spawn").Pool(min(trainer.workers, len(order))) as pool:
-        pool.map(_dagger_worker, [trainer.job(t) for t in order], chunksize=1)
+    episodes = trainer.recipe.dagger.episodes
+    job = trainer.job(tracks[0])[:5]
+    manifests: dict[str, tuple] = {}
+    tasks: list[tuple[float, tuple]] = []
+    for track in tracks:
+        config = trainer.dagger_config(track)
+        manifest, todo = pending_episodes(trainer.dagger_dir() / track, config, episodes)
+        manifests[track] = (manifest, [eid for eid, _, _ in todo], {})
+        plan = [eid for eid, _, _ in episode_plan(config, episodes)]
+        for eid, route, _ in todo:
+            tasks.append((-route.length_m, (job, track, plan.index(eid), manifest.config_hash)))
+    tasks.sort(key=lambda t: t[0])  # stable: plan order among routes of equal length
+    workers = min(trainer.workers, len(tasks))
+    bar = tqdm(total=len(tasks), desc="DAgger collection", unit="ep", disable=not trainer.progress)
+    with mp.get_context("spawn").Pool(workers) as pool:
+        for track, eid, entry in pool.imap_unordered(_dagger_episode, [t for _, t in tasks], chunksize=1):
+            manifest, order, finished = manifests[track]
+            finished[eid] = entry
+            while order and order[0] in finished:
+                manifest.episodes.append(finished.pop(order.pop(0)))
+                write_manifest(manifest)
+            bar.update(1)
+    bar.close()

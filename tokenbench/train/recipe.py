@@ -56,10 +56,12 @@ class DaggerRecipe:
     episodes: int = 48  # per track: 3 cycles over its 16 routes
     seed: int = 102
     noise: float = 0.0  # the learner's own mistakes are the perturbation
-    # True: train the aggregate from the seed's initial weights, as DAgger trains a new policy on the
-    # aggregated data (measured better than going on from the cloned weights for 600 steps: docs/model.md);
-    # False: go on from the cloned weights
-    restart: bool = True
+    # False: go on from the cloned weights, with the aggregate's batches drawn by `Recipe.balance` (a
+    # re-balancing fine-tune after the uniformly sampled cloning); True: train from the seed's initial
+    # weights. With uniform batches restarting drove better (600 steps on: tiny DS 23.6 vs 67.8 on five
+    # routes); with instruction-kind balanced batches going on for 1,200 steps drove tiny at 60.3 (one run)
+    # against 51.5 for the uniform restart (docs/model.md "Recipe history").
+    restart: bool = False
     optim: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=1200, batch=16, lr=1e-3))
 
 
@@ -86,6 +88,11 @@ class Recipe:
     dagger: DaggerRecipe = field(default_factory=DaggerRecipe)
     adapt: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=150, batch=16, lr=1e-3))
     adapt_samples: int = 2400  # stage 3 draws from this fixed subset (its pseudo-labels are cached)
+    # How the DAgger round and stage 3 draw their batches (behaviour cloning always draws uniform
+    # shuffled epochs): "kind" = every instruction kind equally often (command-balanced sampling),
+    # "sqrt" = in proportion to the square root of its count, "none" = uniform shuffled epochs.
+    # tokenbench/train/balance.py says why.
+    balance: str = "kind"
     eval_samples: int = 400  # held-out samples for the open-loop errors
     pseudo: PseudoLabelRecipe = field(default_factory=PseudoLabelRecipe)
     # torch threads of the single-process stages (1, 2, pseudo-labels); 0 = every core. Stage-3 worker

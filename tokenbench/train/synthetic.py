@@ -22,6 +22,7 @@ INSTRUCTIONS = (
     "change to the left lane",
     "keep your lane and slow down",
 )
+KINDS = ("follow_road", "turn_left", "turn_right", "change_lane_left", "follow_lane")  # bank class of each
 _CURVE = {0: 0.0, 1: 0.06, 2: -0.06, 3: 0.02, 4: 0.0}
 
 
@@ -65,6 +66,9 @@ def synthetic_episode(seed: int, steps: int) -> tuple[dict[str, np.ndarray], dic
         "route": "straight",
         "seed": seed,
         "instructions": [INSTRUCTIONS[instr]],
+        "instruction_info": [
+            {"text": INSTRUCTIONS[instr], "kind": KINDS[instr], "misleading": False, "notice": None}
+        ],
     }
     return arrays, meta
 
