@@ -390,3 +390,26 @@ def test_batch_balancing_enters_the_hashes_unless_uniform():
     none = dataclasses.replace(kind, balance="none")
     assert all_token_hash(model, kind) != all_token_hash(model, none)
     assert adapt_hash(model, kind) != adapt_hash(model, none)
+
+
+def test_stale_copies_of_shipped_weights_are_replaced_and_trained_ones_kept(trained, tmp_path, monkeypatch):
+    import shutil
+
+    from tokenbench.train import pipeline
+    from tokenbench.train.ship import ship
+
+    data, w = trained
+    packaged = tmp_path / "assets" / "weights"
+    ship(w, "smoke", dest=packaged / "smoke")
+    monkeypatch.setattr(pipeline, "PACKAGED_WEIGHTS", packaged)
+    monkeypatch.setenv("TOKENBENCH_HOME", str(tmp_path / "home"))
+    root = ensure_trained(P, ["random"], "finetune", data_dir=data, progress=False, budget=10)
+    trained_here = adapt_path(root, "proxy", "random", 10)
+    mtime = trained_here.stat().st_mtime_ns
+    # an older package's copy: another shipped checkpoint's bytes where the encoder's copy is
+    stale = encoder_path(root)
+    shutil.copyfile(all_token_path(packaged / "smoke", "proxy"), stale)
+    assert pipeline.user_weights_dir(P, packaged / "smoke") == root
+    assert stale.read_bytes() == encoder_path(packaged / "smoke").read_bytes()
+    assert trained_here.stat().st_mtime_ns == mtime  # trained here (no stored_dtype): never touched
+    build_mllm(P, "random", 10, weights=root)
