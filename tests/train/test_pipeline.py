@@ -198,8 +198,11 @@ def test_shipped_float16_copies_load_with_the_same_hash(trained, tmp_path):
     )
 
 
-def test_what_the_shipped_weights_lack_is_trained_outside_the_package(trained, tmp_path, monkeypatch):
-    from tokenbench.train import is_packaged, pipeline
+@pytest.fixture
+def packaged_smoke(trained, tmp_path, monkeypatch):
+    """The smoke weights shipped into a temporary package folder, with an empty TOKENBENCH_HOME:
+    (data, packaged weights root)."""
+    from tokenbench.train import pipeline
     from tokenbench.train.ship import ship
 
     data, w = trained
@@ -207,6 +210,13 @@ def test_what_the_shipped_weights_lack_is_trained_outside_the_package(trained, t
     ship(w, "smoke", dest=packaged / "smoke")
     monkeypatch.setattr(pipeline, "PACKAGED_WEIGHTS", packaged)
     monkeypatch.setenv("TOKENBENCH_HOME", str(tmp_path / "home"))
+    return data, packaged
+
+
+def test_what_the_shipped_weights_lack_is_trained_outside_the_package(packaged_smoke, tmp_path):
+    from tokenbench.train import is_packaged
+
+    data, packaged = packaged_smoke
     shipped = {f: f.stat().st_mtime_ns for f in packaged.rglob("*") if f.is_file()}
 
     # what the package has: used in place
@@ -392,17 +402,12 @@ def test_batch_balancing_enters_the_hashes_unless_uniform():
     assert adapt_hash(model, kind) != adapt_hash(model, none)
 
 
-def test_stale_copies_of_shipped_weights_are_replaced_and_trained_ones_kept(trained, tmp_path, monkeypatch):
+def test_stale_copies_of_shipped_weights_are_replaced_and_trained_ones_kept(packaged_smoke):
     import shutil
 
     from tokenbench.train import pipeline
-    from tokenbench.train.ship import ship
 
-    data, w = trained
-    packaged = tmp_path / "assets" / "weights"
-    ship(w, "smoke", dest=packaged / "smoke")
-    monkeypatch.setattr(pipeline, "PACKAGED_WEIGHTS", packaged)
-    monkeypatch.setenv("TOKENBENCH_HOME", str(tmp_path / "home"))
+    data, packaged = packaged_smoke
     root = ensure_trained(P, ["random"], "finetune", data_dir=data, progress=False, budget=10)
     trained_here = adapt_path(root, "proxy", "random", 10)
     mtime = trained_here.stat().st_mtime_ns
