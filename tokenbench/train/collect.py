@@ -27,24 +27,31 @@ def episode_dirs(data_dir: Path) -> list[Path]:
     return sorted(p for p in data_dir.iterdir() if p.is_dir() and read_manifest(p).episodes)
 
 
-def ensure_data(data_dir: Path, recipe: Recipe, progress: bool = True) -> list[Path]:
+def ensure_data(data_dir: Path, recipe: Recipe, progress: bool = True, workers: int = 1) -> list[Path]:
+    """The collection directories under `data_dir`, collected first if there are none (in `workers`
+    processes, one episode per task, when workers > 1: the same data, tokenbench.sim.collect_workers)."""
     data_dir = Path(data_dir)
     dirs = episode_dirs(data_dir)
     if dirs:
         return dirs
     from tokenbench.sim.collect import CollectConfig, collect
+    from tokenbench.sim.collect_workers import collect_in_workers
 
     d = recipe.data
-    for track in d.tracks:
-        print(
-            f"[tokenbench train] stage 0: collecting {d.episodes} expert episodes on track {track!r} "
-            f"(seed offsets from {d.seed}, noise {d.noise}) into {data_dir / track}",
-            file=sys.stderr,
-            flush=True,
-        )
-        collect(
-            data_dir / track, CollectConfig(track=track, seed=d.seed, noise=d.noise), d.episodes, progress
-        )
+    collections = [(data_dir / t, CollectConfig(track=t, seed=d.seed, noise=d.noise), d.episodes)
+                   for t in d.tracks]
+    print(
+        f"[tokenbench train] stage 0: collecting {d.episodes} expert episodes per track "
+        f"({', '.join(d.tracks)}; seed offsets from {d.seed}, noise {d.noise}) into {data_dir}"
+        + (f" in {workers} processes" if workers > 1 else ""),
+        file=sys.stderr,
+        flush=True,
+    )
+    if workers > 1:
+        collect_in_workers(collections, workers, progress=progress, desc="stage 0: expert episodes")
+    else:
+        for out, config, episodes in collections:
+            collect(out, config, episodes, progress)
     dirs = episode_dirs(data_dir)
     if not dirs:
         raise RuntimeError(f"stage 0: the collector wrote no episodes into {data_dir}")

@@ -28,6 +28,7 @@ import sys
 import time
 from collections.abc import Sequence
 from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -39,9 +40,10 @@ from tokenbench.atomic import atomic_path, atomic_write_text
 from tokenbench.model.build import build_mllm, build_reducer, resolve_profile
 from tokenbench.model.mllm import DrivingMLLM
 from tokenbench.profiles import Profile
-from tokenbench.sim.collect import CollectConfig, collect, episode_plan, pending_episodes, record_episode
+from tokenbench.sim.collect import CollectConfig, collect
+from tokenbench.sim.collect_workers import collect_in_workers
 from tokenbench.sim.dagger import ExpertLabelledPolicy
-from tokenbench.sim.dataset import config_hash, read_manifest, write_manifest
+from tokenbench.sim.dataset import config_hash, read_manifest
 
 from .adapt import adapt_reducer
 from .all_token import train_all_token
@@ -241,7 +243,7 @@ class Trainer:
     # ---------------------------------------------------------------- data
     def stores(self) -> tuple[FrameStore, FrameStore]:
         if self._stores is None:
-            dirs = ensure_data(self.data, self.recipe, self.progress)
+            dirs = ensure_data(self.data, self.recipe, self.progress, self.workers)
             train, held = split_episodes(load_all(dirs), self.recipe.data.heldout_every)
             self._stores = FrameStore.from_episodes(train), FrameStore.from_episodes(held)
             log(
@@ -655,46 +657,16 @@ def _learner(job: tuple) -> tuple[Trainer, ExpertLabelledPolicy]:
     return _LEARNER[0][1]
 
 
-def _dagger_episode(task: tuple) -> tuple[str, str, dict]:
-    """One DAgger episode in a worker process: (job, track, plan index, collection hash) -> its entry."""
-    job, track, index, collection = task
+def dagger_policy(job: tuple) -> ExpertLabelledPolicy:
+    """The DAgger driver of a collection worker (one torch thread: the workers share the cores)."""
     torch.set_num_threads(1)
-    trainer, policy = _learner(job)
-    config = trainer.dagger_config(track)
-    item = episode_plan(config, trainer.recipe.dagger.episodes)[index]
-    return track, item[0], record_episode(trainer.dagger_dir() / track, config, item, policy, collection)
+    return _learner(job)[1]
 
 
 def run_dagger_workers(trainer: Trainer, tracks: list[str]) -> None:
-    """The DAgger collection in `trainer.workers` processes, one episode per task, the longest routes
-    first (so that no long episode starts last and runs alone). The parent appends each track's entries
-    to its manifest in plan order as they become contiguous, so the manifest (and hence the frame order
-    of the data) is the same as a one-process collection's, and a killed run loses only the episodes
-    in flight or finished out of order."""
-    import multiprocessing as mp
-
-    from tqdm import tqdm
-
+    """The DAgger collection in `trainer.workers` processes, one episode per task, longest routes first;
+    the data equal a one-process collection's (tokenbench.sim.collect_workers)."""
     episodes = trainer.recipe.dagger.episodes
-    job = trainer.job(tracks[0])[:5]
-    manifests: dict[str, tuple] = {}
-    tasks: list[tuple[float, tuple]] = []
-    for track in tracks:
-        config = trainer.dagger_config(track)
-        manifest, todo = pending_episodes(trainer.dagger_dir() / track, config, episodes)
-        manifests[track] = (manifest, [eid for eid, _, _ in todo], {})
-        plan = [eid for eid, _, _ in episode_plan(config, episodes)]
-        for eid, route, _ in todo:
-            tasks.append((-route.length_m, (job, track, plan.index(eid), manifest.config_hash)))
-    tasks.sort(key=lambda t: t[0])  # stable: plan order among routes of equal length
-    workers = min(trainer.workers, len(tasks))
-    bar = tqdm(total=len(tasks), desc="DAgger collection", unit="ep", disable=not trainer.progress)
-    with mp.get_context("spawn").Pool(workers) as pool:
-        for track, eid, entry in pool.imap_unordered(_dagger_episode, [t for _, t in tasks], chunksize=1):
-            manifest, order, finished = manifests[track]
-            finished[eid] = entry
-            while order and order[0] in finished:
-                manifest.episodes.append(finished.pop(order.pop(0)))
-                write_manifest(manifest)
-            bar.update(1)
-    bar.close()
+    collections = [(trainer.dagger_dir() / t, trainer.dagger_config(t), episodes) for t in tracks]
+    collect_in_workers(collections, trainer.workers, partial(dagger_policy, trainer.job(tracks[0])[:5]),
+                       progress=trainer.progress, desc="DAgger collection")
