@@ -20,6 +20,9 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed offset of the first cycle over the routes")
     p.add_argument("--noise", type=float, default=0.02,
                    help="probability per step of starting a 0.5-1.5 s control-noise burst (default 0.02)")
+    p.add_argument("--routes", default="track", choices=["track", "variants"],
+                   help="the track's own routes (default) or their maneuver variants: the same junctions "
+                        "driven to every other exit (training data, tokenbench.sim.variants)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -37,8 +40,9 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--seed must be >= 0, got {args.seed}")
         if not 0.0 <= args.noise <= 1.0:
             raise UsageError(f"--noise must be a probability in [0, 1], got {args.noise}")
-        out = args.out or Path("data") / "episodes" / args.track
-        config = CollectConfig(track=args.track, seed=args.seed, noise=args.noise)
+        name = args.track if args.routes == "track" else f"variants-{args.track}"
+        out = args.out or Path("data") / "episodes" / name
+        config = CollectConfig(track=args.track, seed=args.seed, noise=args.noise, routes=args.routes)
         manifest = collect(out, config, args.episodes, progress=not args.no_progress)
     except (TrackError, CollectionConfigError, dataset.DatasetError) as err:
         raise UsageError(str(err)) from err

@@ -25,6 +25,9 @@ from .expert import ExpertPolicy
 from .noise import NoiseConfig
 from .spec import POLICY_HZ, SENSORS, SIM_HZ, WAYPOINT_DT, WAYPOINTS
 from .tracks import load_track, track_file
+from .variants import maneuver_variants
+
+ROUTE_SETS = ("track", "variants")
 
 
 class CollectionConfigError(ValueError):
@@ -39,23 +42,43 @@ class CollectConfig:
     # who drives: "expert", or a name for the policy passed to `collect` (e.g. "dagger-<weights hash>",
     # dagger.py), which is part of the config hash and prefixes the episode ids
     agent: str = "expert"
+    # which routes: "track" = the track's own, "variants" = their maneuver variants (variants.py:
+    # training data in which the instruction, not the junction, tells where to go)
+    routes: str = "track"
+
+    def __post_init__(self) -> None:
+        if self.routes not in ROUTE_SETS:
+            raise ValueError(f"unknown route set {self.routes!r} (choose from {', '.join(ROUTE_SETS)})")
 
     def to_dict(self) -> dict[str, Any]:
         routes_sha = hashlib.sha256(track_file(self.track).read_bytes()).hexdigest()[:16]
-        return {"track": self.track, "seed": self.seed, "noise": self.noise, "agent": self.agent,
-                "routes_sha256": routes_sha, "format_version": dataset.VERSION,
-                "sim_hz": SIM_HZ, "policy_hz": POLICY_HZ, "waypoints": WAYPOINTS, "waypoint_dt": WAYPOINT_DT,
-                "rgb_shape": list(SENSORS.rgb_shape), "bev_shape": list(SENSORS.bev_shape)}
+        out = {"track": self.track, "seed": self.seed, "noise": self.noise, "agent": self.agent,
+               "routes_sha256": routes_sha, "format_version": dataset.VERSION,
+               "sim_hz": SIM_HZ, "policy_hz": POLICY_HZ, "waypoints": WAYPOINTS, "waypoint_dt": WAYPOINT_DT,
+               "rgb_shape": list(SENSORS.rgb_shape), "bev_shape": list(SENSORS.bev_shape)}
+        if self.routes != "track":  # hashed only when not the default: older collections keep theirs
+            out["routes"] = self.routes
+        return out
+
+    def route_list(self) -> list:
+        return load_track(self.track) if self.routes == "track" else maneuver_variants(self.track)
 
 
 def episode_plan(config: CollectConfig, episodes: int) -> list[tuple[str, Any, int]]:
-    """(episode id, route, seed offset) for episodes 0..episodes-1."""
-    routes = load_track(config.track)
+    """(episode id, route, seed offset) for episodes 0..episodes-1.
+
+    Ids: "<track>-<i>-<route>-s<offset>"; "<agent>-<track>-..." for other drivers; "variants-<track>-..."
+    for maneuver variants (they sort after the track collections' ids, so adding them never changes
+    which of those episodes an every-k-th held-out split picks).
+    """
+    routes = config.route_list()
     plan = []
     for i in range(episodes):
         route = routes[i % len(routes)]
         offset = config.seed + i // len(routes)
         prefix = config.track if config.agent == "expert" else f"{config.agent}-{config.track}"
+        if config.routes == "variants":
+            prefix = f"variants-{prefix}"
         plan.append((f"{prefix}-{i:05d}-{route.id}-s{offset}", route, offset))
     return plan
 

@@ -93,8 +93,9 @@ def _resolve(events: list[dict[str, Any]], maneuvers: dict[str, float], where: s
     return tuple(sorted(resolved, key=lambda r: r.at_m))
 
 
-def parse_route(raw: dict[str, Any], track: str, where_file: str) -> Route:
-    """Build, plan and validate one route table (its length is measured on the planned path)."""
+def parse_route(raw: dict[str, Any], track: str, where_file: str, check_length: bool = True) -> Route:
+    """Build, plan and validate one route table (its length is measured on the planned path and, with
+    check_length, checked against the track's length class)."""
     from .world import planned_route
 
     rid = raw.get("id")
@@ -125,7 +126,7 @@ def parse_route(raw: dict[str, Any], track: str, where_file: str) -> Route:
     instructions = _resolve(events, planned.plan.maneuvers, where)
     length = round(planned.plan.path.route_length, 2)
     lo, hi = LENGTH_CLASSES[track]
-    if not lo <= length < hi and not (track == "short" and length == hi):
+    if check_length and not lo <= length < hi and not (track == "short" and length == hi):
         raise TrackError(f"{where}: length {length:.1f} m is outside the {track} class [{lo}, {hi}) m")
     return Route(id=rid, track=track, scenario=route.scenario, destination=route.destination,
                  instructions=instructions, seed=route.seed, length_m=length, params=route.params,

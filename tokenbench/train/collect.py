@@ -12,6 +12,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from tokenbench.sim.collect import CollectConfig, collect
+from tokenbench.sim.collect_workers import collect_in_workers
 from tokenbench.sim.dataset import Episode, load_episodes, read_manifest
 
 from .recipe import Recipe
@@ -27,30 +29,46 @@ def episode_dirs(data_dir: Path) -> list[Path]:
     return sorted(p for p in data_dir.iterdir() if p.is_dir() and read_manifest(p).episodes)
 
 
+def recipe_collections(data_dir: Path, recipe: Recipe) -> list[tuple[Path, CollectConfig, int]]:
+    """What stage 0 collects: <data>/<track>/ (the track's routes) and, with `variants`,
+    <data>/variants-<track>/ (their maneuver variants), for every recipe track."""
+    d = recipe.data
+    out = [(data_dir / t, CollectConfig(track=t, seed=d.seed, noise=d.noise), d.episodes) for t in d.tracks]
+    if d.variants:
+        out += [(data_dir / f"variants-{t}", CollectConfig(track=t, seed=d.seed, noise=d.noise,
+                                                           routes="variants"), d.variants)
+                for t in d.tracks]
+    return out
+
+
 def ensure_data(data_dir: Path, recipe: Recipe, progress: bool = True, workers: int = 1) -> list[Path]:
-    """The collection directories under `data_dir`, collected first if there are none (in `workers`
-    processes, one episode per task, when workers > 1: the same data, tokenbench.sim.collect_workers)."""
+    """The collection directories under `data_dir`. An empty directory gets every recipe collection; one
+    laid out by stage 0 (a sub-directory per recipe track) gets those it lacks or that are unfinished
+    (e.g. the variants after the recipe gained them); any other directory is the user's own data and is
+    used as it is. In `workers` processes, one episode per task, when workers > 1 (the same data,
+    tokenbench.sim.collect_workers)."""
     data_dir = Path(data_dir)
     dirs = episode_dirs(data_dir)
-    if dirs:
-        return dirs
-    from tokenbench.sim.collect import CollectConfig, collect
-    from tokenbench.sim.collect_workers import collect_in_workers
-
     d = recipe.data
-    collections = [(data_dir / t, CollectConfig(track=t, seed=d.seed, noise=d.noise), d.episodes)
-                   for t in d.tracks]
+    collections = recipe_collections(data_dir, recipe)
+    if dirs and not all(data_dir / t in dirs for t in d.tracks):
+        return dirs  # the user's own collection(s)
+    todo = [c for c in collections if len(read_manifest(c[0]).episodes) < c[2]]
+    if not todo:
+        return dirs
     print(
         f"[tokenbench train] stage 0: collecting {d.episodes} expert episodes per track "
-        f"({', '.join(d.tracks)}; seed offsets from {d.seed}, noise {d.noise}) into {data_dir}"
-        + (f" in {workers} processes" if workers > 1 else ""),
+        f"({', '.join(d.tracks)}; seed offsets from {d.seed}, noise {d.noise})"
+        + (f" and {d.variants} per track on its maneuver variants" if d.variants else "")
+        + f" into {data_dir}" + (f" in {workers} processes" if workers > 1 else "")
+        + f": {', '.join(c[0].name for c in todo)}",
         file=sys.stderr,
         flush=True,
     )
     if workers > 1:
-        collect_in_workers(collections, workers, progress=progress, desc="stage 0: expert episodes")
+        collect_in_workers(todo, workers, progress=progress, desc="stage 0: expert episodes")
     else:
-        for out, config, episodes in collections:
+        for out, config, episodes in todo:
             collect(out, config, episodes, progress)
     dirs = episode_dirs(data_dir)
     if not dirs:

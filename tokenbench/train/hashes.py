@@ -36,10 +36,18 @@ def encoder_hash(profile: Profile, recipe: Recipe) -> str:
             "arch": dataclasses.asdict(encoder_config(profile)),
             "recipe": dataclasses.asdict(recipe.encoder),
             "bev_weight": recipe.encoder_bev_weight,
-            "data": dataclasses.asdict(recipe.data),
+            "data": data_key(recipe),
             "seed": recipe.seed,
         }
     )
+
+
+def data_key(recipe: Recipe) -> dict:
+    """The data recipe; `variants` only when there are any (checkpoints from before it keep their hashes)."""
+    out = dataclasses.asdict(recipe.data)
+    if not out["variants"]:
+        del out["variants"]
+    return out
 
 
 def behaviour_cloning_hash(model: DrivingMLLM, recipe: Recipe) -> str:
@@ -56,7 +64,7 @@ def behaviour_cloning_hash(model: DrivingMLLM, recipe: Recipe) -> str:
             "llm_tag": model.llm_tag,
             "tokenizer": tokenizer_digest(model.tokenizer),
             "recipe": dataclasses.asdict(recipe.all_token),
-            "data": dataclasses.asdict(recipe.data),
+            "data": data_key(recipe),
             "seed": recipe.seed,
         }
     )

@@ -32,6 +32,10 @@ class DataRecipe:
     noise: float = 0.05  # probability per step of a control-noise burst (recovery data)
     heldout_every: int = 8  # every k-th episode (sorted by id) is held out for open-loop evaluation
     sample_stride: int = 2  # a training sample every k-th step (neighbouring steps are near-duplicates)
+    # expert episodes per track on the maneuver variants of its routes (tokenbench.sim.variants: the same
+    # junctions driven to the other exits, so the instruction and not the scene says where to go), into
+    # <data>/variants-<track>/; 0 = none
+    variants: int = 0
 
 
 @dataclass(frozen=True)

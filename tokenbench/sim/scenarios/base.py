@@ -127,6 +127,10 @@ class Scenario:
     make_env: Callable[[Any, EgoStart], Any]  # (params, ego start) -> env (not reset)
     plan_route: Callable[[Any, Any, str, list], RoutePlan]  # (network, params, destination, instructions)
     priority_nodes: frozenset[str] = frozenset()  # "ring": nodes of the roads with right of way
+    # destination -> the one navigation kind that names it ("left" -> "turn_left"), for scenarios whose
+    # destinations differ only in that instruction (the map and the rest of the route stay); empty for
+    # the freeway, whose destinations change the instruction sequence (tokenbench.sim.variants)
+    maneuver_kinds: Mapping[str, str] = field(default_factory=dict)
 
     def parse_params(self, raw: Mapping[str, Any], where: str) -> Any:
         import dataclasses

@@ -137,4 +137,5 @@ SCENARIO = Scenario(
     build_network=build_network,
     make_env=make_env,
     plan_route=plan_route,
+    maneuver_kinds=TURN_KINDS,
 )

@@ -189,4 +189,5 @@ SCENARIO = Scenario(
     make_env=make_env,
     plan_route=plan_route,
     priority_nodes=RING_NODES,
+    maneuver_kinds=EXIT_KINDS,
 )
