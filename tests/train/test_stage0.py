@@ -27,6 +27,8 @@ def test_variants_are_collected_beside_the_track_and_filled_later(tmp_path, monk
     assert [e["route"] for e in read_manifest(data / "variants-tiny").episodes] == ["t01~straight"]
     assert (data / "tiny" / read_manifest(data / "tiny").episodes[0]["file"]).stat().st_mtime_ns == kept
     assert read_manifest(data / "variants-tiny").config["routes"] == "variants"
+    # a recipe without variants does not read the variants lying in the same folder
+    assert ensure_data(data, recipe(), progress=False) == [data / "tiny"]
 
 
 def test_a_users_own_collection_is_used_as_it_is(tmp_path, monkeypatch):

@@ -4,7 +4,8 @@ A data directory is either one collection (a manifest.json with episodes) or a p
 per track (`<data>/<track>/manifest.json`, as `tokenbench collect --out` writes them). If it holds no
 episodes, the simulator's collector fills `<data>/<track>/` for every recipe track: the expert with
 control-noise bursts, `episodes` per track cycling over the track's routes with seed offsets from
-`seed` up (evaluation runs use offsets 0, 1, 2, ...: the default seed 100 keeps training traffic apart).
+`seed` up (evaluation runs use offsets 0, 1, 2, ...: the default seed 100 keeps training traffic apart),
+and with `DataRecipe.variants` also `<data>/variants-<track>/` (the maneuver variants of its routes).
 """
 
 from __future__ import annotations
@@ -45,8 +46,8 @@ def ensure_data(data_dir: Path, recipe: Recipe, progress: bool = True, workers: 
     """The collection directories under `data_dir`. An empty directory gets every recipe collection; one
     laid out by stage 0 (a sub-directory per recipe track) gets those it lacks or that are unfinished
     (e.g. the variants after the recipe gained them); any other directory is the user's own data and is
-    used as it is. In `workers` processes, one episode per task, when workers > 1 (the same data,
-    tokenbench.sim.collect_workers)."""
+    used as it is. Returns the recipe's collections only (sorted), or the user's. Collected in `workers`
+    processes, one episode per task, when workers > 1 (the same data, tokenbench.sim.collect_workers)."""
     data_dir = Path(data_dir)
     dirs = episode_dirs(data_dir)
     d = recipe.data
@@ -54,8 +55,11 @@ def ensure_data(data_dir: Path, recipe: Recipe, progress: bool = True, workers: 
     if dirs and not all(data_dir / t in dirs for t in d.tracks):
         return dirs  # the user's own collection(s)
     todo = [c for c in collections if len(read_manifest(c[0]).episodes) < c[2]]
+    # Exactly the recipe's collections, in sorted order (as episode_dirs lists them): others in the same
+    # folder, e.g. variants a recipe without them does not use, are not read.
+    wanted = sorted(c[0] for c in collections)
     if not todo:
-        return dirs
+        return wanted
     print(
         f"[tokenbench train] stage 0: collecting {d.episodes} expert episodes per track "
         f"({', '.join(d.tracks)}; seed offsets from {d.seed}, noise {d.noise})"
@@ -70,10 +74,7 @@ def ensure_data(data_dir: Path, recipe: Recipe, progress: bool = True, workers: 
     else:
         for out, config, episodes in todo:
             collect(out, config, episodes, progress)
-    dirs = episode_dirs(data_dir)
-    if not dirs:
-        raise RuntimeError(f"stage 0: the collector wrote no episodes into {data_dir}")
-    return dirs
+    return wanted
 
 
 def load_all(dirs: list[Path]) -> list[Episode]:
