@@ -83,6 +83,7 @@ def test_drive_runs_report_mean_and_std(capsys):
     (["drive", "--agent", "expert", "--track", "tiny", "--runs", "0"], "--runs must be >= 1"),
     (["collect", "--track", "tiny", "--episodes", "0"], "--episodes must be >= 1"),
     (["collect", "--track", "huge", "--episodes", "1"], "unknown track"),
+    (["collect", "--track", "tiny", "--episodes", "1", "--routes", "train"], "invalid choice"),
 ])
 def test_bad_cli_input_exits_2_with_a_message(argv, message, capsys):
     with pytest.raises(SystemExit) as err:

@@ -1,0 +1,157 @@
+"""Pilot: do maneuver variants in the DAgger round's data make the all-token model read the instruction?
+
+The question (docs/model.md, "Recipe history"): the all-token model turns where its training routes
+turned, from how their junctions look, and swapping "left" / "right" in the text changes nothing. A
+maneuver variant (tokenbench.sim.variants) drives the same junction approach to another exit, so in
+its samples only the text says where to go. This pilot:
+
+1. collects `--variants` expert episodes per track on the maneuver variants (into
+   <data>/variants-<track>/, resumable; the same collection `DataRecipe.variants` makes), every 8th
+   episode held out as in stage 0;
+2. trains the DAgger round exactly as `tokenbench train` does (from the behaviour-cloning checkpoint,
+   `Recipe.dagger.optim`, instruction-kind balanced batches, seed) on expert + DAgger + variant samples;
+3. compares it with the weights directory's own all-token model (the same round without variants):
+   the instruction probe (scripts/probe_instruction_following.py's numbers) on the held-out variant
+   episodes and on the expert's held-out episodes, and the closed loop on `--track` (every route, seed
+   offset 0) for both.
+
+    python scripts/pilot_maneuver_variants.py --weights DIR [--data DIR] [--variants 22] [--out DIR]
+
+Writes <out>/pilot.json and <out>/all-token-variants.safetensors (a pilot, not a pipeline checkpoint:
+it is never loaded by `tokenbench`). All reducers would get the same data if the recipe adopted it; no
+reducer is involved here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+from safetensors.torch import save_file
+
+from tokenbench.agent import ModelPolicy
+from tokenbench.profiles import get_profile
+from tokenbench.sim.collect import CollectConfig
+from tokenbench.sim.collect_workers import collect_in_workers
+from tokenbench.sim.dataset import load_episodes
+from tokenbench.sim.episode import run_track
+from tokenbench.train.all_token import train_all_token
+from tokenbench.train.balance import sample_weights
+from tokenbench.train.checkpoints import prefixed
+from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store, split_episodes
+from tokenbench.train.pipeline import Trainer, default_data_dir
+
+SIDED = ("turn_left", "turn_right", "go_straight", "change_lane_left", "change_lane_right")
+
+
+def swap_sides(text: str) -> str:
+    return text.replace("left", "\0").replace("right", "left").replace("\0", "right")
+
+
+def probe(model, samples: SampleSet, bank: FeatureBank, text_tokens: int, lateral: float) -> dict:
+    """Per sided kind: samples, mean y10 of the expert / model / model with left and right swapped."""
+    y10 = samples.target[:, -1, 1]
+    out = {}
+    with torch.inference_mode():
+        for kind in SIDED:
+            rows = [i for i, k in enumerate(samples.kinds) if k == kind
+                    and (abs(float(y10[i])) > lateral or kind == "go_straight")]
+            if not rows:
+                continue
+            idx = torch.tensor(rows)
+            frames = bank.window(samples.frame_index[idx])
+            pred = model.forward_tokens(frames, samples.text_ids[idx], samples.text_mask[idx])[:, -1, 1]
+            texts = [swap_sides(samples.instructions[i]) for i in rows]
+            ids, mask = model.tokenizer.encode(texts, text_tokens)
+            swapped = model.forward_tokens(frames, ids, mask)[:, -1, 1]
+            out[kind] = {"samples": len(rows), "expert": round(float(y10[idx].mean()), 2),
+                         "model": round(float(pred.mean()), 2), "swapped": round(float(swapped.mean()), 2)}
+    return out
+
+
+def closed_loop(model, track: str, seed: int, routes: list[str] | None) -> dict:
+    """The track's routes once (seed offset 0): mean DS / RC / IS, how episodes ended, DS per route."""
+    results = run_track(track, ModelPolicy(model.eval(), seed=seed), seed=0, route_ids=routes)
+    ends: dict[str, int] = {}
+    for r in results:
+        ends[r.termination] = ends.get(r.termination, 0) + 1
+    n = len(results)
+    return {"ds": round(sum(r.ds for r in results) / n, 2), "rc": round(sum(r.rc for r in results) / n, 2),
+            "is": round(sum(r.is_ for r in results) / n, 3), "ends": ends,
+            "per_route": {r.route_id: round(r.ds, 1) for r in results}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--profile", default="default")
+    ap.add_argument("--weights", type=Path, required=True, help="a `tokenbench train` output directory")
+    ap.add_argument("--data", type=Path, default=None, help="its data directory (default: the profile's)")
+    ap.add_argument("--variants", type=int, default=22, help="variant episodes per track (default 22)")
+    ap.add_argument("--track", default="tiny", help="closed-loop track (default tiny)")
+    ap.add_argument("--routes", default=None, help="closed-loop route ids, comma-separated (default: all)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--lateral", type=float, default=4.0)
+    ap.add_argument("--out", type=Path, default=Path("pilot-variants"))
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    prof = get_profile(args.profile)
+    data = args.data or default_data_dir(prof.name)
+    args.out.mkdir(parents=True, exist_ok=True)
+    trainer = Trainer(prof, args.weights, data, None, "base", progress=True)
+    recipe = trainer.recipe
+    d = recipe.data
+    report: dict = {"weights": str(args.weights), "variants_per_track": args.variants, "timings_s": {}}
+
+    start = time.perf_counter()
+    collections = [(data / f"variants-{t}", CollectConfig(track=t, seed=d.seed, noise=d.noise,
+                                                          routes="variants"), args.variants)
+                   for t in d.tracks]
+    collect_in_workers(collections, args.workers, desc="variants")
+    report["timings_s"]["collect"] = round(time.perf_counter() - start, 1)
+    episodes = [ep for out, _, _ in collections for ep in load_episodes(out)]
+    train_eps, held_eps = split_episodes(episodes, d.heldout_every)
+    report["variant_episodes"] = {"train": len(train_eps), "heldout": len(held_eps)}
+
+    trainer.encoder()
+    encoder = trainer.base.encoder
+    build = (prof.frames, prof.frame_stride, d.sample_stride, trainer.base.tokenizer, prof.text_tokens)
+    v_train, v_held = FrameStore.from_episodes(train_eps), FrameStore.from_episodes(held_eps)
+    v_samples, v_bank = SampleSet.build(v_train, *build), encode_store(encoder, v_train)
+    checks = {"heldout_variants": (SampleSet.build(v_held, *build), encode_store(encoder, v_held)),
+              "heldout_expert": (trainer.samples("heldout"), trainer.bank("heldout"))}
+    base_samples, base_bank = trainer.samples("train+dagger"), trainer.bank("train+dagger")
+    samples = SampleSet.concat(base_samples, v_samples, base_bank.tokens.shape[0])
+    bank = FeatureBank.concat(base_bank, v_bank)
+    report["samples"] = {"expert+dagger": len(base_samples), "variants": len(v_samples)}
+
+    def probes() -> dict:
+        return {f"probe_{name}": probe(trainer.base, s, b, prof.text_tokens, args.lateral)
+                for name, (s, b) in checks.items()}
+
+    trainer.all_token()  # the directory's own all-token model (finished: loads it)
+    report["without_variants"] = probes()
+    trainer.load_base(*trainer.behaviour_cloning_ckpt())
+    weights = sample_weights(samples.kinds, recipe.balance)
+    fit = train_all_token(trainer.base, bank, samples, recipe, True, optim=recipe.dagger.optim,
+                          desc="DAgger round + variants", weights=weights)
+    report["timings_s"]["fit"] = round(fit.seconds, 1)
+    parts = {"llm": trainer.base.llm, "projector": trainer.base.projector, "head": trainer.base.head}
+    tensors = {k: v.contiguous() for name, m in parts.items() for k, v in prefixed(m, name).items()}
+    save_file(tensors, str(args.out / "all-token-variants.safetensors"),
+              metadata={"pilot": "scripts/pilot_maneuver_variants.py"})
+    report["with_variants"] = probes()
+    start = time.perf_counter()
+    routes = args.routes.split(",") if args.routes else None
+    report["with_variants"]["closed_loop"] = closed_loop(trainer.base, args.track, recipe.seed, routes)
+    trainer.all_token()
+    report["without_variants"]["closed_loop"] = closed_loop(trainer.base, args.track, recipe.seed, routes)
+    report["timings_s"]["closed_loop"] = round(time.perf_counter() - start, 1)
+    (args.out / "pilot.json").write_text(json.dumps(report, indent=2))
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
