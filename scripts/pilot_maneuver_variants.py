@@ -84,7 +84,7 @@ def closed_loop(model, track: str, seed: int, routes: list[str] | None) -> dict:
             "per_route": {r.route_id: round(r.ds, 1) for r in results}}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--profile", default="default")
     ap.add_argument("--weights", type=Path, required=True, help="a `tokenbench train` output directory")
@@ -95,12 +95,12 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--lateral", type=float, default=4.0)
     ap.add_argument("--out", type=Path, default=Path("pilot-variants"))
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     torch.set_num_threads(2)
     prof = get_profile(args.profile)
     data = args.data or default_data_dir(prof.name)
     args.out.mkdir(parents=True, exist_ok=True)
-    trainer = Trainer(prof, args.weights, data, None, "base", progress=True)
+    trainer = Trainer(prof, args.weights, data, None, "base", progress=True, workers=args.workers)
     recipe = trainer.recipe
     d = recipe.data
     report: dict = {"weights": str(args.weights), "variants_per_track": args.variants, "timings_s": {}}
@@ -151,7 +151,8 @@ def main() -> None:
     report["timings_s"]["closed_loop"] = round(time.perf_counter() - start, 1)
     (args.out / "pilot.json").write_text(json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

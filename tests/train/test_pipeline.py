@@ -418,3 +418,29 @@ def test_stale_copies_of_shipped_weights_are_replaced_and_trained_ones_kept(pack
     assert stale.read_bytes() == encoder_path(packaged / "smoke").read_bytes()
     assert trained_here.stat().st_mtime_ns == mtime  # trained here (no stored_dtype): never touched
     build_mllm(P, "random", 10, weights=root)
+
+
+def test_maneuver_variants_pilot_script_runs_on_the_smoke_model(trained, tmp_path, monkeypatch):
+    """scripts/pilot_maneuver_variants.py end to end on the smoke weights: one variant episode, one route."""
+    import importlib.util
+    from pathlib import Path
+
+    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
+    data, weights = trained
+    script = Path(__file__).resolve().parents[2] / "scripts" / "pilot_maneuver_variants.py"
+    spec = importlib.util.spec_from_file_location("pilot_maneuver_variants", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    before = {p.name: p.stat().st_mtime_ns for p in weights.rglob("*.safetensors")}
+    out = tmp_path / "pilot"
+    argv = ["--profile", "smoke", "--weights", str(weights), "--data", str(data), "--variants", "2",
+            "--routes", "t01", "--workers", "1", "--out", str(out)]
+    assert module.main(argv) == 0
+    report = json.loads((out / "pilot.json").read_text())
+    assert report["variant_episodes"] == {"train": 1, "heldout": 1}
+    for side in ("with_variants", "without_variants"):
+        assert set(report[side]["closed_loop"]["per_route"]) == {"t01"}
+        assert "probe_heldout_variants" in report[side]
+    assert (out / "all-token-variants.safetensors").is_file()
+    # the pipeline's own checkpoints are never written by the pilot
+    assert {p.name: p.stat().st_mtime_ns for p in weights.rglob("*.safetensors")} == before
