@@ -45,7 +45,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--llm", type=Path, default=None, help="a local Hugging Face causal-LM checkpoint folder")
     p.add_argument("--llm-size", default="base", choices=("base", "large"), help="proxy LLM size")
-    p.add_argument("--workers", type=int, default=1, help="processes for stage 3 (default 1)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes for the collections (stage 0, DAgger) and stage 3 (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
