@@ -12,27 +12,31 @@ its samples only the text says where to go. This pilot:
    `Recipe.dagger.optim`, instruction-kind balanced batches, seed) on expert + DAgger + variant samples;
 3. compares it with the weights directory's own all-token model (the same round without variants):
    the instruction probe (scripts/probe_instruction_following.py's numbers) on the held-out variant
-   episodes and on the expert's held-out episodes, and the closed loop on `--track` (every route, seed
-   offset 0) for both.
+   episodes and on the expert's held-out episodes, and the closed loop on `--track` (every route,
+   traffic seed offsets 0 .. --runs - 1) for both.
 
-    python scripts/pilot_maneuver_variants.py --weights DIR [--data DIR] [--variants 22] [--out DIR]
+    python scripts/pilot_maneuver_variants.py --weights DIR [--data DIR] [--variants 22] [--runs 3]
+                                              [--out DIR]
 
 Writes <out>/pilot.json and <out>/all-token-variants.safetensors (a pilot, not a pipeline checkpoint:
-it is never loaded by `tokenbench`). All reducers would get the same data if the recipe adopted it; no
-reducer is involved here.
+it is never loaded by `tokenbench`). Rerunning resumes: the fit is loaded if its file exists, and
+closed-loop runs already in pilot.json are kept (so `--runs 3` after a `--runs 1` adds runs 1 and 2).
+All reducers would get the same data if the recipe adopted it; no reducer is involved here.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import time
 from pathlib import Path
 
 import torch
-from safetensors.torch import save_file
+from safetensors.torch import load_file, save_file
 
 from tokenbench.agent import ModelPolicy
+from tokenbench.atomic import atomic_path, atomic_write_text
 from tokenbench.profiles import get_profile
 from tokenbench.sim.collect import CollectConfig
 from tokenbench.sim.collect_workers import collect_in_workers
@@ -40,7 +44,7 @@ from tokenbench.sim.dataset import load_episodes
 from tokenbench.sim.episode import run_track
 from tokenbench.train.all_token import train_all_token
 from tokenbench.train.balance import sample_weights
-from tokenbench.train.checkpoints import prefixed
+from tokenbench.train.checkpoints import load_prefixed, prefixed
 from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store, split_episodes
 from tokenbench.train.pipeline import Trainer, default_data_dir
 
@@ -72,9 +76,10 @@ def probe(model, samples: SampleSet, bank: FeatureBank, text_tokens: int, latera
     return out
 
 
-def closed_loop(model, track: str, seed: int, routes: list[str] | None) -> dict:
-    """The track's routes once (seed offset 0): mean DS / RC / IS, how episodes ended, DS per route."""
-    results = run_track(track, ModelPolicy(model.eval(), seed=seed), seed=0, route_ids=routes)
+def closed_loop(model, track: str, seed: int, routes: list[str] | None, offset: int) -> dict:
+    """The track's routes once (traffic seed offset `offset`): mean DS / RC / IS, how episodes ended, DS
+    per route."""
+    results = run_track(track, ModelPolicy(model.eval(), seed=seed), seed=offset, route_ids=routes)
     ends: dict[str, int] = {}
     for r in results:
         ends[r.termination] = ends.get(r.termination, 0) + 1
@@ -91,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=None, help="its data directory (default: the profile's)")
     ap.add_argument("--variants", type=int, default=22, help="variant episodes per track (default 22)")
     ap.add_argument("--track", default="tiny", help="closed-loop track (default tiny)")
+    ap.add_argument("--runs", type=int, default=1, help="closed-loop runs, seed offsets 0..R-1 (default 1)")
     ap.add_argument("--routes", default=None, help="closed-loop route ids, comma-separated (default: all)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--lateral", type=float, default=4.0)
@@ -103,14 +109,20 @@ def main(argv: list[str] | None = None) -> int:
     trainer = Trainer(prof, args.weights, data, None, "base", progress=True, workers=args.workers)
     recipe = trainer.recipe
     d = recipe.data
+    report_path = args.out / "pilot.json"
     report: dict = {"weights": str(args.weights), "variants_per_track": args.variants, "timings_s": {}}
+    if report_path.is_file():  # resume: finished closed-loop runs are kept
+        report = json.loads(report_path.read_text())
+        if report.get("variants_per_track") != args.variants:
+            raise SystemExit(f"{report_path} holds a pilot with {report.get('variants_per_track')} variants "
+                             f"per track, not {args.variants}: use another --out")
 
     start = time.perf_counter()
     collections = [(data / f"variants-{t}", CollectConfig(track=t, seed=d.seed, noise=d.noise,
                                                           routes="variants"), args.variants)
                    for t in d.tracks]
     collect_in_workers(collections, args.workers, desc="variants")
-    report["timings_s"]["collect"] = round(time.perf_counter() - start, 1)
+    report["timings_s"].setdefault("collect", round(time.perf_counter() - start, 1))
     episodes = [ep for out, _, _ in collections for ep in load_episodes(out)]
     train_eps, held_eps = split_episodes(episodes, d.heldout_every)
     report["variant_episodes"] = {"train": len(train_eps), "heldout": len(held_eps)}
@@ -132,26 +144,47 @@ def main(argv: list[str] | None = None) -> int:
                 for name, (s, b) in checks.items()}
 
     trainer.all_token()  # the directory's own all-token model (finished: loads it)
-    report["without_variants"] = probes()
-    trainer.load_base(*trainer.behaviour_cloning_ckpt())
-    weights = sample_weights(samples.kinds, recipe.balance)
-    fit = train_all_token(trainer.base, bank, samples, recipe, True, optim=recipe.dagger.optim,
-                          desc="DAgger round + variants", weights=weights)
-    report["timings_s"]["fit"] = round(fit.seconds, 1)
+    report["without_variants"] = {**report.get("without_variants", {}), **probes()}
+    ckpt = args.out / "all-token-variants.safetensors"
     parts = {"llm": trainer.base.llm, "projector": trainer.base.projector, "head": trainer.base.head}
-    tensors = {k: v.contiguous() for name, m in parts.items() for k, v in prefixed(m, name).items()}
-    save_file(tensors, str(args.out / "all-token-variants.safetensors"),
-              metadata={"pilot": "scripts/pilot_maneuver_variants.py"})
-    report["with_variants"] = probes()
-    start = time.perf_counter()
+    if ckpt.is_file():  # a finished pilot fit is loaded, never redone or overwritten
+        tensors = load_file(str(ckpt))
+        for name, module in parts.items():
+            load_prefixed(module, tensors, name, ckpt)
+    else:
+        trainer.load_base(*trainer.behaviour_cloning_ckpt())
+        weights = sample_weights(samples.kinds, recipe.balance)
+        fit = train_all_token(trainer.base, bank, samples, recipe, True, optim=recipe.dagger.optim,
+                              desc="DAgger round + variants", weights=weights)
+        report["timings_s"]["fit"] = round(fit.seconds, 1)
+        tensors = {k: v.contiguous() for name, m in parts.items() for k, v in prefixed(m, name).items()}
+        with atomic_path(ckpt) as tmp:
+            save_file(tensors, tmp, metadata={"pilot": "scripts/pilot_maneuver_variants.py"})
+    report["with_variants"] = {**report.get("with_variants", {}), **probes()}
+    write(report_path, report)
+
+    # Closed loop, one entry per (model, seed offset), saved after each, so a rerun goes on where it stopped.
     routes = args.routes.split(",") if args.routes else None
-    report["with_variants"]["closed_loop"] = closed_loop(trainer.base, args.track, recipe.seed, routes)
-    trainer.all_token()
-    report["without_variants"]["closed_loop"] = closed_loop(trainer.base, args.track, recipe.seed, routes)
-    report["timings_s"]["closed_loop"] = round(time.perf_counter() - start, 1)
-    (args.out / "pilot.json").write_text(json.dumps(report, indent=2))
+    models = {"with_variants": lambda: None, "without_variants": trainer.all_token}
+    for side, prepare in models.items():
+        runs = report[side].setdefault("closed_loop", {})
+        todo = [str(k) for k in range(args.runs) if str(k) not in runs]
+        if todo:
+            prepare()
+        for k in todo:
+            runs[k] = closed_loop(trainer.base, args.track, recipe.seed, routes, int(k))
+            write(report_path, report)
+    for side in models:
+        ds = [r["ds"] for r in report[side]["closed_loop"].values()]
+        report[side]["closed_loop_ds"] = {"runs": len(ds), "mean": round(statistics.mean(ds), 2),
+                                          "std": round(statistics.pstdev(ds), 2)}
+    write(report_path, report)
     print(json.dumps(report, indent=2))
     return 0
+
+
+def write(path: Path, report: dict) -> None:
+    atomic_write_text(path, json.dumps(report, indent=2))
 
 
 if __name__ == "__main__":

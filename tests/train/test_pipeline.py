@@ -439,8 +439,17 @@ def test_maneuver_variants_pilot_script_runs_on_the_smoke_model(trained, tmp_pat
     report = json.loads((out / "pilot.json").read_text())
     assert report["variant_episodes"] == {"train": 1, "heldout": 1}
     for side in ("with_variants", "without_variants"):
-        assert set(report[side]["closed_loop"]["per_route"]) == {"t01"}
+        assert set(report[side]["closed_loop"]) == {"0"}
+        assert set(report[side]["closed_loop"]["0"]["per_route"]) == {"t01"}
         assert "probe_heldout_variants" in report[side]
-    assert (out / "all-token-variants.safetensors").is_file()
+    fitted = out / "all-token-variants.safetensors"
+    stat = fitted.stat()
+    # a rerun with more runs keeps the fit and run 0, and adds run 1
+    assert module.main([*argv, "--runs", "2"]) == 0
+    again = json.loads((out / "pilot.json").read_text())
+    for side in ("with_variants", "without_variants"):
+        assert again[side]["closed_loop"]["0"] == report[side]["closed_loop"]["0"]
+        assert set(again[side]["closed_loop"]) == {"0", "1"} and again[side]["closed_loop_ds"]["runs"] == 2
+    assert fitted.stat().st_mtime_ns == stat.st_mtime_ns and fitted.stat().st_ino == stat.st_ino
     # the pipeline's own checkpoints are never written by the pilot
     assert {p.name: p.stat().st_mtime_ns for p in weights.rglob("*.safetensors")} == before
