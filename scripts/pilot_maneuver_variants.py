@@ -27,6 +27,7 @@ All reducers would get the same data if the recipe adopted it; no reducer is inv
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import time
@@ -38,13 +39,13 @@ from safetensors.torch import load_file, save_file
 from tokenbench.agent import ModelPolicy
 from tokenbench.atomic import atomic_path, atomic_write_text
 from tokenbench.profiles import get_profile
-from tokenbench.sim.collect import CollectConfig
 from tokenbench.sim.collect_workers import collect_in_workers
 from tokenbench.sim.dataset import load_episodes
 from tokenbench.sim.episode import run_track
 from tokenbench.train.all_token import train_all_token
 from tokenbench.train.balance import sample_weights
 from tokenbench.train.checkpoints import load_prefixed, prefixed
+from tokenbench.train.collect import recipe_collections
 from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store, split_episodes
 from tokenbench.train.pipeline import Trainer, default_data_dir
 
@@ -118,9 +119,9 @@ def main(argv: list[str] | None = None) -> int:
                              f"per track, not {args.variants}: use another --out")
 
     start = time.perf_counter()
-    collections = [(data / f"variants-{t}", CollectConfig(track=t, seed=d.seed, noise=d.noise,
-                                                          routes="variants"), args.variants)
-                   for t in d.tracks]
+    # the very collections stage 0 makes when the recipe has `variants`
+    with_variants = dataclasses.replace(recipe, data=dataclasses.replace(d, variants=args.variants))
+    collections = [c for c in recipe_collections(data, with_variants) if c[1].routes == "variants"]
     collect_in_workers(collections, args.workers, desc="variants")
     report["timings_s"].setdefault("collect", round(time.perf_counter() - start, 1))
     episodes = [ep for out, _, _ in collections for ep in load_episodes(out)]
