@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import platform
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -10,7 +11,7 @@ import torch
 from torch import Tensor
 
 import reducers
-from tokenbench.cost.pipeline import count_step, step_cost
+from tokenbench.cost.pipeline import count_step, cpu_name, step_cost
 from tokenbench.cost.reference import ReferenceStep
 from tokenbench.profiles import get_profile
 from tokenbench.sim.spec import SENSORS, WAYPOINTS
@@ -111,6 +112,15 @@ def test_step_cost_measures_memory_and_times_with_provenance() -> None:
     prov = cost.provenance
     assert prov["threads"] == torch.get_num_threads() and prov["attention"] == "sdpa"
     assert (prov["device"], prov["dtype"], prov["iters"]) == ("cpu", "float32", 10)
+
+
+def test_cpu_name_gives_the_model_and_its_widest_vector_extension(tmp_path) -> None:
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nmodel name\t: AMD EPYC\nflags\t\t: fpu sse4_2 avx avx2 fma\n")
+    assert cpu_name(info) == "AMD EPYC (avx2)"
+    info.write_text("model name\t: Intel Xeon\nflags\t: avx2 avx512f avx512bw\n")
+    assert cpu_name(info) == "Intel Xeon (avx512f)"
+    assert cpu_name(tmp_path / "missing") == (platform.processor() or platform.machine())
 
 
 @dataclass

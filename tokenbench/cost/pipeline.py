@@ -35,6 +35,7 @@ import inspect
 import platform
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -302,8 +303,24 @@ def provenance(model: nn.Module, batch: int = 1) -> dict[str, Any]:
         "batch": batch,
         "torch": torch.__version__,
         "transformers": transformers.__version__,
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": cpu_name(),
     }
+
+
+def cpu_name(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """The CPU's model name and its widest vector extension, e.g. "AMD EPYC (avx2)": timings (and, by
+    floating point, closed loops) differ between the CPUs a machine of one kind can be drawn with.
+    Falls back to platform.processor() / machine() where /proc/cpuinfo is missing."""
+    try:
+        info = Path(cpuinfo).read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    model = next((line.split(":", 1)[1].strip() for line in info.splitlines()
+                  if line.startswith("model name")), "") or platform.machine()
+    flags = set(next((line.split(":", 1)[1].split() for line in info.splitlines()
+                      if line.startswith("flags")), []))
+    simd = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), "")
+    return f"{model} ({simd})" if simd else model
 
 
 @dataclass
