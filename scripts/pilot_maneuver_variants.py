@@ -47,34 +47,10 @@ from tokenbench.train.balance import sample_weights
 from tokenbench.train.checkpoints import load_prefixed, prefixed
 from tokenbench.train.collect import recipe_collections
 from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store, split_episodes
+from tokenbench.train.instruction_probe import instruction_probe
 from tokenbench.train.pipeline import Trainer, default_data_dir
 
-SIDED = ("turn_left", "turn_right", "go_straight", "change_lane_left", "change_lane_right")
-
-
-def swap_sides(text: str) -> str:
-    return text.replace("left", "\0").replace("right", "left").replace("\0", "right")
-
-
-def probe(model, samples: SampleSet, bank: FeatureBank, text_tokens: int, lateral: float) -> dict:
-    """Per sided kind: samples, mean y10 of the expert / model / model with left and right swapped."""
-    y10 = samples.target[:, -1, 1]
-    out = {}
-    with torch.inference_mode():
-        for kind in SIDED:
-            rows = [i for i, k in enumerate(samples.kinds) if k == kind
-                    and (abs(float(y10[i])) > lateral or kind == "go_straight")]
-            if not rows:
-                continue
-            idx = torch.tensor(rows)
-            frames = bank.window(samples.frame_index[idx])
-            pred = model.forward_tokens(frames, samples.text_ids[idx], samples.text_mask[idx])[:, -1, 1]
-            texts = [swap_sides(samples.instructions[i]) for i in rows]
-            ids, mask = model.tokenizer.encode(texts, text_tokens)
-            swapped = model.forward_tokens(frames, ids, mask)[:, -1, 1]
-            out[kind] = {"samples": len(rows), "expert": round(float(y10[idx].mean()), 2),
-                         "model": round(float(pred.mean()), 2), "swapped": round(float(swapped.mean()), 2)}
-    return out
+KINDS = ("turn_left", "turn_right", "go_straight", "change_lane_left", "change_lane_right")
 
 
 def closed_loop(model, track: str, seed: int, routes: list[str] | None, offset: int) -> dict:
@@ -141,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     report["samples"] = {"expert+dagger": len(base_samples), "variants": len(v_samples)}
 
     def probes() -> dict:
-        return {f"probe_{name}": probe(trainer.base, s, b, prof.text_tokens, args.lateral)
+        return {f"probe_{name}": instruction_probe(trainer.base, s, b, prof.text_tokens, args.lateral,
+                                                   KINDS, unthresholded=("go_straight",))
                 for name, (s, b) in checks.items()}
 
     trainer.all_token()  # the directory's own all-token model (finished: loads it)

@@ -26,14 +26,9 @@ import torch
 from tokenbench.profiles import get_profile
 from tokenbench.train import weights_dir
 from tokenbench.train.checkpoints import read_meta
+from tokenbench.train.instruction_probe import SIDED, instruction_probe
 from tokenbench.train.loading import load_weights
 from tokenbench.train.pipeline import Trainer, default_data_dir, with_reducer
-
-SIDED = ("turn_left", "turn_right", "change_lane_left", "change_lane_right")
-
-
-def swap_sides(text: str) -> str:
-    return text.replace("left", "\0").replace("right", "left").replace("\0", "right")
 
 
 def main() -> None:
@@ -62,25 +57,14 @@ def main() -> None:
         model = with_reducer(trainer.base, args.reducer, budget, trainer.recipe.seed)
         model = load_weights(model, root).eval()
     samples, bank = trainer.samples(args.split), trainer.bank(args.split)
-    y10 = samples.target[:, -1, 1]
-    rows = [i for i, k in enumerate(samples.kinds) if k in SIDED and abs(float(y10[i])) > args.lateral]
+    rows = instruction_probe(model, samples, bank, prof.text_tokens, args.lateral)
     if not rows:
         raise SystemExit(f"no {args.split} samples of the kinds {SIDED} with |y10| > {args.lateral} m")
-    idx = torch.tensor(rows)
-    with torch.inference_mode():
-        frames = bank.window(samples.frame_index[idx])
-        pred = model.forward_tokens(frames, samples.text_ids[idx], samples.text_mask[idx])[:, -1, 1]
-        texts = [swap_sides(samples.instructions[i]) for i in rows]
-        ids, mask = model.tokenizer.encode(texts, prof.text_tokens)
-        swapped = model.forward_tokens(frames, ids, mask)[:, -1, 1]
     print(f"{args.reducer} ({root}), {args.split} samples with |y10| > {args.lateral} m")
     print("y10 = lateral offset of the last waypoint, metres, + = left")
     print(f"{'kind':20s} {'samples':>7s} {'expert':>7s} {'model':>7s} {'swapped':>8s}")
-    for kind in SIDED:
-        j = torch.tensor([n for n, i in enumerate(rows) if samples.kinds[i] == kind], dtype=torch.long)
-        if len(j):
-            print(f"{kind:20s} {len(j):7d} {float(y10[idx][j].mean()):7.2f} {float(pred[j].mean()):7.2f} "
-                  f"{float(swapped[j].mean()):8.2f}")
+    for kind, r in rows.items():
+        print(f"{kind:20s} {r['samples']:7d} {r['expert']:7.2f} {r['model']:7.2f} {r['swapped']:8.2f}")
 
 
 if __name__ == "__main__":
