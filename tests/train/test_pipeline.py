@@ -453,3 +453,39 @@ def test_maneuver_variants_pilot_script_runs_on_the_smoke_model(trained, tmp_pat
     assert fitted.stat().st_mtime_ns == stat.st_mtime_ns and fitted.stat().st_ino == stat.st_ino
     # the pipeline's own checkpoints are never written by the pilot
     assert {p.name: p.stat().st_mtime_ns for p in weights.rglob("*.safetensors")} == before
+
+
+def test_dagger_round2_pilot_script_runs_on_the_smoke_model(trained, tmp_path, monkeypatch):
+    """scripts/pilot_dagger_round2.py end to end on the smoke weights: one round-2 episode, one route."""
+    import importlib.util
+    from pathlib import Path
+
+    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
+    data, weights = trained
+    # imported by name (not from its file): its learner factory is pickled for the collection workers
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[2] / "scripts"))
+    module = importlib.import_module("pilot_dagger_round2")
+    before = {p.name: p.stat().st_mtime_ns for p in weights.rglob("*.safetensors")}
+    out = tmp_path / "pilot"
+    argv = ["--profile", "smoke", "--weights", str(weights), "--data", str(data), "--episodes", "1",
+            "--tracks", "tiny", "--runs", "1", "--routes", "t01", "--workers", "1", "--out", str(out)]
+    assert module.main(argv) == 0
+    report = json.loads((out / "pilot.json").read_text())
+    assert report["samples"]["round2"] > 0
+    for side in ("round1", "round2"):
+        assert set(report[side]["closed_loop"]["tiny"]["0"]) == {"t01"}
+        assert report[side]["closed_loop_summary"]["tiny"]["runs"]["0"]["ends"]
+        assert report[side]["open_loop"]["l1"] >= 0
+    # the round-2 fit moved the weights away from round 1's
+    assert report["round2"]["open_loop"] != report["round1"]["open_loop"]
+    fitted = out / "all-token-round2.safetensors"
+    stat = fitted.stat()
+    # a rerun with a second run keeps the fit and run 0, and adds run 1
+    argv[argv.index("--runs") + 1] = "2"
+    assert module.main(argv) == 0
+    again = json.loads((out / "pilot.json").read_text())
+    for side in ("round1", "round2"):
+        assert again[side]["closed_loop"]["tiny"]["0"] == report[side]["closed_loop"]["tiny"]["0"]
+        assert set(again[side]["closed_loop"]["tiny"]) == {"0", "1"}
+    assert fitted.stat().st_mtime_ns == stat.st_mtime_ns and fitted.stat().st_ino == stat.st_ino
+    assert {p.name: p.stat().st_mtime_ns for p in weights.rglob("*.safetensors")} == before
