@@ -198,6 +198,9 @@ def main(argv: list[str] | None = None) -> int:
                                                         unit="route"):
             report[which]["closed_loop"][track][run][route_id] = result
             write(report_path, report)
+        if pool:
+            pool.close()  # the workers exit on their own; leaving the block would terminate() them
+            pool.join()
     for which in MODELS:
         table = {}
         for track in tracks:

@@ -26,6 +26,22 @@ def test_dummy_sdl_driver_is_refused(monkeypatch):
         compat.ensure_offscreen_rendering()
 
 
+def test_a_process_that_rendered_still_dies_on_sigterm():
+    """Pitfall 5: without SDL_NO_SIGNAL_HANDLERS, SDL swallows SIGTERM and the process sleeps on."""
+    code = (
+        "import os, signal, time\n"
+        "from tokenbench.sim.tracks import load_track\n"
+        "from tokenbench.sim.world import World\n"
+        "World(load_track('tiny')[0]).sense()\n"
+        "os.kill(os.getpid(), signal.SIGTERM)\n"
+        "time.sleep(3)\n"
+        "print('survived SIGTERM')\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "SDL_NO_SIGNAL_HANDLERS"}
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert "survived" not in done.stdout and done.returncode == -15, done.stderr[-2000:]
+
+
 def test_frames_are_not_black_and_the_ego_is_green():
     world = World(TINY["t07"])
     rgb, bev, _ = world.sense()

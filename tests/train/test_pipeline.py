@@ -258,7 +258,7 @@ def test_dagger_round_trains_on_from_behaviour_cloning(trained):
     n_expert = len(trainer.store("train"))
     frames = trainer.samples("train+dagger").frame_index
     assert (frames >= n_expert).any() and (frames < n_expert).any()
-    assert len(trainer.bank("train+dagger")) == n_expert + len(trainer.store("dagger"))
+    assert len(trainer.bank("train+dagger")) == n_expert + len(trainer.store("dagger1"))
     from tokenbench.train.collect import episode_dirs
 
     assert episode_dirs(data) == [data]
@@ -489,3 +489,82 @@ def test_dagger_round2_pilot_script_runs_on_the_smoke_model(trained, tmp_path, m
         assert set(again[side]["closed_loop"]["tiny"]) == {"0", "1"}
     assert fitted.stat().st_mtime_ns == stat.st_mtime_ns and fitted.stat().st_ino == stat.st_ino
     assert {p.name: p.stat().st_mtime_ns for p in weights.rglob("*.safetensors")} == before
+
+
+def test_dagger_rounds_must_be_positive():
+    from tokenbench.train.recipe import DaggerRecipe
+
+    with pytest.raises(ValueError, match="rounds must be >= 1"):
+        DaggerRecipe(rounds=0)
+
+
+def test_shipped_default_checkpoints_keep_their_config_hashes(tmp_path):
+    """Every shipped checkpoint's stored hash is the one the current code computes: a recipe field added
+    with a neutral default (DAgger rounds = 1, variants = 0) must not move any of them."""
+    from tokenbench.train.checkpoints import read_meta
+    from tokenbench.train.pipeline import PACKAGED_WEIGHTS, Trainer, with_reducer
+
+    root = PACKAGED_WEIGHTS / "default"
+    if not encoder_path(root).exists():
+        pytest.skip(f"no shipped default weights in {root}")
+    trainer = Trainer(get_profile("default"), root, tmp_path, None, "base", progress=False)
+    for path, chash in (trainer.encoder_ckpt(), trainer.behaviour_cloning_ckpt(), trainer.all_token_ckpt()):
+        assert read_meta(path)["config_hash"] == chash, path
+    shipped = sorted(all_token_path(root, "proxy").parent.glob("adapt/*.safetensors"))
+    assert shipped
+    for ckpt in shipped:
+        reducer, budget = ckpt.stem.split("@")
+        model = with_reducer(trainer.base, reducer, int(budget), trainer.recipe.seed)
+        assert read_meta(ckpt)["config_hash"] == trainer.adapt_ckpt(model)[1], ckpt
+
+
+def test_two_dagger_rounds_chain_their_learners(trained, tmp_path):
+    """rounds = 2: round 1 is the one-round recipe's all-token model (same hash, same data), round 2's
+    learner is round 1's model, its episodes continue the seed offsets, and it trains on expert + both."""
+    import shutil
+
+    from tokenbench.sim.dataset import read_manifest
+    from tokenbench.train.checkpoints import dagger_round_path, read_meta
+    from tokenbench.train.pipeline import Trainer, build_learner
+
+    data, w = trained
+    two = dataclasses.replace(P, train={**P.train, "dagger": {**P.train["dagger"], "rounds": 2}})
+    root, copy = tmp_path / "w", tmp_path / "data"
+    shutil.copytree(w, root)
+    shutil.copytree(data, copy)
+    one = Trainer(P, root, copy, None, "base", progress=False)
+    trainer = Trainer(two, root, copy, None, "base", progress=False)
+    assert trainer.round_ckpt(1)[1] == one.all_token_ckpt()[1] != trainer.all_token_ckpt()[1]
+    assert trainer.dagger_dir(1) == one.dagger_dir() != trainer.dagger_dir(2)
+    # the one-round model serves as round 1: it only has to be where a two-round recipe keeps round 1
+    final = all_token_path(root, "proxy")
+    for suffix in (".safetensors", ".json"):
+        shutil.move(final.with_suffix(suffix), dagger_round_path(root, "proxy", 1).with_suffix(suffix))
+    round1 = load_file(str(dagger_round_path(root, "proxy", 1)))
+    trainer.encoder()
+    trainer.all_token()
+    assert read_meta(final)["config_hash"] == trainer.all_token_ckpt()[1]
+    report = json.loads(report_path(final).read_text())
+    assert report["dagger_round"] == 2 and "tiny" in report["dagger_learner_ds"]
+    round2 = load_file(str(final))
+    assert any(not torch.equal(round1[k], round2[k]) for k in round1)  # training went on
+
+    (collection,) = trainer.dagger_data(2)  # finished: nothing is collected again
+    manifest = read_manifest(collection)
+    d = trainer.recipe.dagger
+    assert manifest.config["agent"] == trainer.dagger_dir(2).name
+    assert [e["seed"] for e in manifest.episodes] == [d.seed + 1]  # round 1 used one cycle from d.seed
+    # round 2 trained on expert + round 1 + round 2 samples, in that order, over one concatenated bank
+    parts = [len(trainer.samples(s)) for s in ("train", "dagger1", "dagger2")]
+    assert len(trainer.samples("train+dagger")) == sum(parts) and all(parts)
+    n1 = len(trainer.store("train")) + len(trainer.store("dagger1"))
+    frames = trainer.samples("train+dagger").frame_index
+    assert (frames[-parts[2]:] >= n1).all() and (frames[: -parts[2]] < n1).all()
+    assert len(trainer.bank("train+dagger")) == n1 + len(trainer.store("dagger2"))
+    # round 2's learner is round 1's model, loaded from its checkpoint
+    learner, _ = build_learner((two, root, copy, None, "base", 2))
+    head = learner.base.head.state_dict()
+    for k, v in head.items():
+        torch.testing.assert_close(v, round1[f"head.{k}"].float())
+    with pytest.raises(ValueError, match="rounds 1..2"):
+        trainer.store("dagger3")

@@ -69,4 +69,6 @@ def collect_in_workers(collections: Sequence[Collection], workers: int,
                 dataset.write_manifest(manifest)
             bar.update(1)
             bar.set_postfix(ds=f"{entry['ds']:.0f}")
+        pool.close()  # the workers exit on their own; leaving the block would terminate() them
+        pool.join()
     bar.close()

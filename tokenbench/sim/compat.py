@@ -12,6 +12,11 @@ pitfall comes back:
 4. `IntersectionEnv._make_vehicles` writes DISTANCE_WANTED etc. onto the `other_vehicles_type` *class*,
    which changes every later IDM vehicle in the process: intersections use `IntersectionIDMVehicle`,
    an empty subclass that absorbs those writes (see `vehicles.py`).
+5. SDL (pygame, under highway-env's renderer) installs SIGTERM / SIGINT handlers that turn the signal
+   into a quit event nobody reads, so a process that has rendered ignores SIGTERM: a
+   `multiprocessing.Pool` of rendering workers then hangs on exit (its `terminate()` waits for workers
+   that never die; measured: 4 of 8 two-worker pools; pygame-ce issue #897). We set the SDL hint
+   `SDL_NO_SIGNAL_HANDLERS=1` before pygame starts (the pools also close and join their workers).
 """
 
 from __future__ import annotations
@@ -24,12 +29,14 @@ _PATCH_FLAG = "_tokenbench_scalar_action_guard"
 
 
 def ensure_offscreen_rendering() -> None:
-    """Select SDL's offscreen driver; `dummy` makes highway-env skip drawing entirely (black frames)."""
+    """Select SDL's offscreen driver (`dummy` makes highway-env skip drawing entirely: black frames) and
+    keep SDL's signal handlers out, so that SIGTERM still ends a process that renders (pitfall 5)."""
     if os.environ.get("SDL_VIDEODRIVER") == "dummy":
         raise RuntimeError(
             "SDL_VIDEODRIVER=dummy makes highway-env render black frames; use SDL_VIDEODRIVER=offscreen"
         )
     os.environ["SDL_VIDEODRIVER"] = "offscreen"
+    os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
 
 
 def check_rates(sim_hz: int = SIM_HZ, policy_hz: int = POLICY_HZ) -> int:

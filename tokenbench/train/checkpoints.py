@@ -5,6 +5,7 @@ Layout of a weights directory (one per profile; `tokenbench.train.weights_dir(pr
     encoder.safetensors  (+ encoder.json)                 stage 1: the perception-pretrained encoder
     <llm_tag>/all-token.safetensors  (+ .json)            stage 2: LLM (proxy only) + projector + head
     <llm_tag>/all-token-bc.safetensors  (+ .json)         stage 2 before its DAgger round (training only)
+    <llm_tag>/all-token-round<r>.safetensors  (+ .json)   DAgger round r < the last (recipe.dagger.rounds > 1)
     <llm_tag>/adapt/<reducer>@<budget>.safetensors (+ .json)  stage 3: projector + head + reducer params
 
 `llm_tag` is `proxy` (profile.llm), `proxy-large` (profile.llm_large) or `hf-<name>-<hash>` (`--llm PATH`).
@@ -46,6 +47,11 @@ def all_token_path(root: Path, llm_tag: str) -> Path:
 
 def behaviour_cloning_path(root: Path, llm_tag: str) -> Path:
     return Path(root) / llm_tag / "all-token-bc.safetensors"
+
+
+def dagger_round_path(root: Path, llm_tag: str, round_: int) -> Path:
+    """A DAgger round's model before the last round (the last one is all-token.safetensors)."""
+    return Path(root) / llm_tag / f"all-token-round{round_}.safetensors"
 
 
 def adapt_path(root: Path, llm_tag: str, reducer: str, budget: int) -> Path:

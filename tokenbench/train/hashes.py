@@ -3,7 +3,8 @@
     encoder    geometry (D, grid) + encoder architecture + data / encoder recipe + seed
     behaviour cloning  encoder hash + frames, stride, text length + LLM identity + tokenizer + all-token
                recipe
-    all-token  behaviour-cloning hash + DAgger recipe (the same as behaviour cloning's with no DAgger)
+    all-token  behaviour-cloning hash + DAgger recipe (the same as behaviour cloning's with no DAgger);
+               with several rounds, round r = round r-1's hash + the per-round recipe + r
     adapt      all-token hash + reducer id + budget + adaptation recipe (+ pseudo-label recipe for the
                reducers whose train_signals include pseudo_labels)
     (all-token with a DAgger round, and adapt: + the batch balancing, when it is not "none")
@@ -71,14 +72,29 @@ def behaviour_cloning_hash(model: DrivingMLLM, recipe: Recipe) -> str:
 
 
 def all_token_hash(model: DrivingMLLM, recipe: Recipe) -> str:
-    """The frozen all-token model every reducer builds on (after the DAgger round, if there is one)."""
-    bc = behaviour_cloning_hash(model, recipe)
+    """The frozen all-token model every reducer builds on (after the last DAgger round, if any)."""
     if not uses_dagger(recipe):
-        return bc
-    return config_hash(
-        {"stage": "dagger", "behaviour_cloning": bc, "dagger": dataclasses.asdict(recipe.dagger)}
-        | balance_key(recipe)
+        return behaviour_cloning_hash(model, recipe)
+    return dagger_round_hash(model, recipe, recipe.dagger.rounds)
+
+
+def dagger_round_hash(model: DrivingMLLM, recipe: Recipe, round_: int) -> str:
+    """The all-token model after DAgger round `round_` (1-based; 0 = behaviour cloning).
+
+    Round r depends on round r-1 and the per-round recipe, not on how many rounds follow: so round 1 of
+    a two-round recipe is the one-round recipe's all-token model (the same hash), and checkpoints from
+    before `rounds` existed keep their hashes.
+    """
+    if round_ == 0:
+        return behaviour_cloning_hash(model, recipe)
+    per_round = dataclasses.asdict(recipe.dagger)
+    del per_round["rounds"]
+    previous = (
+        {"behaviour_cloning": behaviour_cloning_hash(model, recipe)}
+        if round_ == 1
+        else {"previous": dagger_round_hash(model, recipe, round_ - 1), "round": round_}
     )
+    return config_hash({"stage": "dagger", **previous, "dagger": per_round} | balance_key(recipe))
 
 
 def uses_dagger(recipe: Recipe) -> bool:

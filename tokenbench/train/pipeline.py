@@ -6,6 +6,8 @@
              then the DAgger round: the cloned model drives the recipe's tracks while the expert labels
              (<data>/dagger-<hash>/<track>/), training goes on over expert + DAgger samples, then frozen
                                                       -> <llm>/all-token.safetensors
+             (recipe.dagger.rounds = R > 1: round r's learner is round r-1's model, written to
+             <llm>/all-token-round<r>.safetensors for r < R; training goes on over expert + rounds 1..r)
              (with no DAgger round, recipe.dagger.episodes = 0, behaviour cloning writes all-token directly)
              pseudo-labels for the stage-3 samples (cached, shared by every reducer that trains on them)
     stage 3  adapt       per reducer: projector + head + reducer -> <llm>/adapt/<id>@<budget>.safetensors
@@ -44,6 +46,7 @@ from tokenbench.sim.collect import CollectConfig, collect
 from tokenbench.sim.collect_workers import collect_in_workers
 from tokenbench.sim.dagger import ExpertLabelledPolicy
 from tokenbench.sim.dataset import config_hash, read_manifest
+from tokenbench.sim.tracks import load_track
 
 from .adapt import adapt_reducer
 from .all_token import train_all_token
@@ -52,6 +55,7 @@ from .checkpoints import (
     adapt_path,
     all_token_path,
     behaviour_cloning_path,
+    dagger_round_path,
     encoder_path,
     is_finished,
     load_checkpoint,
@@ -68,6 +72,7 @@ from .hashes import (
     adapt_hash,
     all_token_hash,
     behaviour_cloning_hash,
+    dagger_round_hash,
     encoder_hash,
     needs_pseudo_labels,
     uses_dagger,
@@ -207,7 +212,7 @@ class Trainer:
         # the samples the frozen all-token model last trained on; stage 3 and its pseudo-labels use them
         self.adapt_split = "train+dagger" if uses_dagger(self.recipe) else "train"
         self._stores: tuple[FrameStore, FrameStore] | None = None
-        self._dagger_store: FrameStore | None = None
+        self._dagger_stores: dict[int, FrameStore] = {}
         self._banks: dict[str, FeatureBank] = {}
         self._samples: dict[str, SampleSet] = {}
         self.timings: dict[str, float] = {}
@@ -224,6 +229,16 @@ class Trainer:
             return self.all_token_ckpt()  # behaviour cloning is the whole of stage 2
         path = behaviour_cloning_path(self.root, self.base.llm_tag)
         return path, behaviour_cloning_hash(self.base, self.recipe)
+
+    def round_ckpt(self, round_: int) -> tuple[Path, str]:
+        """The model after DAgger round `round_` (0 = behaviour cloning; the last round = all-token)."""
+        if round_ == 0:
+            return self.behaviour_cloning_ckpt()
+        if round_ == self.recipe.dagger.rounds:
+            return self.all_token_ckpt()
+        return dagger_round_path(self.root, self.base.llm_tag, round_), dagger_round_hash(
+            self.base, self.recipe, round_
+        )
 
     def adapt_ckpt(self, model: DrivingMLLM) -> tuple[Path, str]:
         red = model.reducer
@@ -253,20 +268,45 @@ class Trainer:
         return self._stores
 
     def store(self, split: str) -> FrameStore:
-        """Frames of a split: "train" / "heldout" (expert episodes) or "dagger" (the DAgger episodes)."""
-        if split == "dagger":
-            if self._dagger_store is None:
-                self._dagger_store = FrameStore.from_episodes(load_all(self.dagger_data()))
-            return self._dagger_store
+        """Frames of a split: "train" / "heldout" (expert episodes) or "dagger<r>" (DAgger round r's)."""
+        if split.startswith("dagger"):
+            round_ = self.dagger_round_of(split)
+            if round_ not in self._dagger_stores:
+                self._dagger_stores[round_] = FrameStore.from_episodes(load_all(self.dagger_data(round_)))
+            return self._dagger_stores[round_]
         if split not in ("train", "heldout"):
             raise ValueError(f"unknown split {split!r}")
         return self.stores()[0 if split == "train" else 1]
 
+    def dagger_round_of(self, split: str) -> int:
+        """The round r of a split "dagger<r>" / "train+dagger<r>" ("train+dagger": the last round)."""
+        digits = split.removeprefix("train+").removeprefix("dagger")
+        rounds = self.recipe.dagger.rounds
+        if not digits and split == "train+dagger":
+            return rounds
+        if not digits.isdigit() or not 1 <= int(digits) <= rounds:
+            raise ValueError(f"unknown split {split!r} (the recipe has DAgger rounds 1..{rounds})")
+        return int(digits)
+
+    def aggregate(self, round_: int) -> str:
+        """The split of expert + DAgger rounds 1..round_ samples (what round `round_` trains on)."""
+        return "train" if round_ == 0 else f"train+dagger{round_}"
+
+    def frame_count(self, split: str) -> int:
+        """Frames of a split, aggregates included (a concatenated bank's length)."""
+        if split.startswith("train+dagger"):
+            round_ = self.dagger_round_of(split)
+            return self.frame_count(self.aggregate(round_ - 1)) + len(self.store(f"dagger{round_}"))
+        return len(self.store(split))
+
     def samples(self, split: str) -> SampleSet:
-        """Samples of a split; "train+dagger" = the expert training samples, then the DAgger ones."""
-        if split == "train+dagger" and split not in self._samples:
+        """Samples of a split; "train+dagger<r>" = the expert training samples, then DAgger rounds 1..r
+        in order; "train+dagger" = through the recipe's last round."""
+        if split.startswith("train+dagger") and split not in self._samples:
+            round_ = self.dagger_round_of(split)
+            previous = self.aggregate(round_ - 1)
             self._samples[split] = SampleSet.concat(
-                self.samples("train"), self.samples("dagger"), len(self.store("train"))
+                self.samples(previous), self.samples(f"dagger{round_}"), self.frame_count(previous)
             )
         if split not in self._samples:
             store = self.store(split)
@@ -284,11 +324,14 @@ class Trainer:
 
     def bank(self, split: str) -> FeatureBank:
         """Frozen-encoder features of every frame of a split, cached under <data>/cache/."""
-        if split == "train+dagger" and split not in self._banks:
-            self._banks[split] = FeatureBank.concat(self.bank("train"), self.bank("dagger"))
+        if split.startswith("train+dagger") and split not in self._banks:
+            round_ = self.dagger_round_of(split)
+            self._banks[split] = FeatureBank.concat(
+                self.bank(self.aggregate(round_ - 1)), self.bank(f"dagger{round_}")
+            )
         if split not in self._banks:
             _, ehash = self.encoder_ckpt()
-            name = split if split != "dagger" else self.dagger_dir().name
+            name = self.dagger_dir(self.dagger_round_of(split)).name if split.startswith("dagger") else split
             path = self.data / "cache" / f"features-{ehash}-{name}.safetensors"
             store = self.store(split)
             if path.exists():
@@ -368,47 +411,62 @@ class Trainer:
         log(f"stage 2 (behaviour cloning) done in {fit.seconds:.0f} s; open-loop {errors}")
 
     # ---------------------------------------------------------------- stage 2: DAgger round
-    def dagger_dir(self) -> Path:
-        """<data>/dagger-<hash of the learner and the collection recipe>/: not a collection itself (its
-        tracks are its sub-directories), so stage 0's and stage 1's data never include it."""
+    def dagger_dir(self, round_: int = 1) -> Path:
+        """<data>/dagger-<hash of the learner and the collection recipe>/: round `round_`'s episodes; not a
+        collection itself (its tracks are its sub-directories), so stage 0's and stage 1's data never
+        include it."""
         d = self.recipe.dagger
-        key = {"learner": self.behaviour_cloning_ckpt()[1], "episodes": d.episodes, "seed": d.seed,
-               "noise": d.noise}
+        key = {"learner": self.round_ckpt(round_ - 1)[1], "episodes": d.episodes, "seed": d.seed,
+               "noise": d.noise} | ({"round": round_} if round_ > 1 else {})
         return self.data / f"dagger-{config_hash(key)[:12]}"
 
-    def dagger_config(self, track: str) -> CollectConfig:
+    def round_seed(self, track: str, round_: int) -> int:
+        """Seed offset of a round's first cycle on `track`: after the cycles of the rounds before it."""
         d = self.recipe.dagger
-        return CollectConfig(track=track, seed=d.seed, noise=d.noise, agent=self.dagger_dir().name)
+        cycles = -(-d.episodes // len(load_track(track)))
+        return d.seed + (round_ - 1) * cycles
 
-    def dagger_data(self) -> list[Path]:
-        """The DAgger episodes, one collection per recipe track (collected here if missing: the
-        behaviour-cloned model drives, the expert labels every step). Resumable per episode."""
+    def dagger_config(self, track: str, round_: int = 1) -> CollectConfig:
         d = self.recipe.dagger
-        dirs = {track: self.dagger_dir() / track for track in self.recipe.data.tracks}
+        return CollectConfig(track=track, seed=self.round_seed(track, round_), noise=d.noise,
+                             agent=self.dagger_dir(round_).name)
+
+    def dagger_data(self, round_: int = 1) -> list[Path]:
+        """Round `round_`'s DAgger episodes, one collection per recipe track (collected here if missing:
+        the previous round's model, the behaviour-cloned one for round 1, drives, the expert labels every
+        step). Resumable per episode."""
+        d = self.recipe.dagger
+        dirs = {track: self.dagger_dir(round_) / track for track in self.recipe.data.tracks}
         todo = [t for t, out in dirs.items() if len(read_manifest(out).episodes) < d.episodes]
         if todo:
             start = time.perf_counter()
+            learner = "the behaviour-cloned model" if round_ == 1 else f"round {round_ - 1}'s model"
             log(
-                f"stage 2: DAgger collection, the behaviour-cloned model drives {d.episodes} episodes "
-                f"per track ({', '.join(todo)}; seed offsets from {d.seed}) into {self.dagger_dir()}"
+                f"stage 2: DAgger collection{self.round_label(round_)}, {learner} drives {d.episodes} "
+                f"episodes per track ({', '.join(todo)}; seed offsets from "
+                f"{self.round_seed(todo[0], round_)}) into {self.dagger_dir(round_)}"
             )
-            # The learner is always read from the behaviour-cloning checkpoint (the base model may hold
-            # the final all-token weights by now, e.g. when stage 3 of another budget needs the data).
-            if not is_finished(*self.behaviour_cloning_ckpt()):
-                self.behaviour_cloning()
+            # The learner is always read from its checkpoint (the base model may hold later weights by
+            # now, e.g. when stage 3 of another budget needs the data).
+            if not is_finished(*self.round_ckpt(round_ - 1)):
+                self.ensure_round(round_ - 1)
                 if is_finished(*self.all_token_ckpt()):
                     self.load_base(*self.all_token_ckpt())
             if self.workers > 1:
-                run_dagger_workers(self, todo)
+                run_dagger_workers(self, todo, round_)
             else:
                 for track in todo:
-                    collect_dagger_track(self.job(track), progress=self.progress)
-            self.timings["stage 2 DAgger collection"] = time.perf_counter() - start
+                    collect_dagger_track(self.job(track, round_), progress=self.progress)
+            self.timings[f"stage 2 DAgger collection{self.round_label(round_)}"] = time.perf_counter() - start
         return list(dirs.values())
 
-    def job(self, track: str) -> tuple:
-        """What a DAgger-collection process needs to rebuild this trainer for one track."""
-        return (self.profile, self.root, self.data, self.llm, self.llm_size, track)
+    def round_label(self, round_: int) -> str:
+        return f" {round_}" if self.recipe.dagger.rounds > 1 else ""
+
+    def job(self, track: str, round_: int = 1) -> tuple:
+        """What a DAgger-collection process needs to rebuild this trainer and a round's learner for one
+        track."""
+        return (self.profile, self.root, self.data, self.llm, self.llm_size, round_, track)
 
     def reinitialise_base(self) -> None:
         """LLM (proxy only), projector and head back to the seed's initial weights (what build_mllm
@@ -422,30 +480,50 @@ class Trainer:
         self.base.head.load_state_dict(fresh.head.state_dict())
 
     def dagger(self) -> None:
-        path, chash = self.all_token_ckpt()
-        dirs = self.dagger_data()
+        """Every DAgger round of the recipe; the base model ends holding the last (the all-token model)."""
+        self.ensure_round(self.recipe.dagger.rounds)
+
+    def ensure_round(self, round_: int) -> None:
+        """Stage 2 through DAgger round `round_` (0 = behaviour cloning): each missing round is trained
+        from the one before it; afterwards the base model holds round `round_`'s weights."""
+        path, chash = self.round_ckpt(round_)
+        if is_finished(path, chash):
+            self.load_base(path, chash)
+            return
+        if round_ == 0:
+            self.behaviour_cloning()
+            return
+        self.ensure_round(round_ - 1)
+        dirs = self.dagger_data(round_)
         learner_ds = {p.name: mean_ds(read_manifest(p).episodes) for p in dirs}
-        samples = self.samples("train+dagger")
-        log(f"stage 2: DAgger round on {len(samples)} samples (expert + DAgger); learner DS {learner_ds}")
+        split = self.aggregate(round_)
+        samples = self.samples(split)
+        label = self.round_label(round_)
+        log(f"stage 2: DAgger round{label} on {len(samples)} samples (expert + DAgger); "
+            f"learner DS {learner_ds}")
+        self.load_base(*self.round_ckpt(round_ - 1))  # goes on from the learner
         if self.recipe.dagger.restart:
             self.reinitialise_base()
         fit = train_all_token(
             self.base,
-            self.bank("train+dagger"),
+            self.bank(split),
             samples,
             self.recipe,
             self.progress,
             optim=self.recipe.dagger.optim,
-            desc="stage 2: DAgger round",
+            desc=f"stage 2: DAgger round{label}",
             weights=sample_weights(samples.kinds, self.recipe.balance),
         )
         errors = open_loop_errors(
             self.base, self.bank("heldout"), self.samples("heldout"), seed=self.recipe.seed
         )
         report = {"fit": fit.to_dict(), "open_loop": errors, "dagger_learner_ds": learner_ds}
-        self.save_base(path, chash, "all-token", report)
-        self.timings["stage 2 DAgger round"] = fit.seconds
-        log(f"stage 2 (DAgger round) done in {fit.seconds:.0f} s; open-loop {errors}")
+        last = round_ == self.recipe.dagger.rounds
+        if self.recipe.dagger.rounds > 1:
+            report["dagger_round"] = round_
+        self.save_base(path, chash, "all-token" if last else f"dagger-round{round_}", report)
+        self.timings[f"stage 2 DAgger round{label}"] = fit.seconds
+        log(f"stage 2 (DAgger round{label}) done in {fit.seconds:.0f} s; open-loop {errors}")
 
     # ---------------------------------------------------------------- pseudo-labels
     def adapt_samples(self) -> SampleSet:
@@ -624,36 +702,45 @@ def run_workers(
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers) as pool:
         pool.map(_worker, [(prof, [r], budget, root, data, llm, llm_size) for r in todo], chunksize=1)
+        pool.close()  # the workers exit on their own; leaving the block would terminate() them
+        pool.join()
 
 
 def collect_dagger_track(job: tuple, progress: bool = False) -> None:
-    """One track's DAgger episodes: the behaviour-cloned model (read from its checkpoint) drives, the
-    expert labels. `job` = Trainer.job(track); runs in a worker process or in the trainer's own."""
-    prof, root, data, llm, llm_size, track = job
-    trainer = Trainer(prof, root, data, llm, llm_size, progress=False)
-    trainer.encoder()
-    trainer.behaviour_cloning()  # finished: loads the checkpoint
-    policy = ExpertLabelledPolicy(ModelPolicy(trainer.base, seed=trainer.recipe.seed))
+    """One track's DAgger episodes of one round: the round's learner (read from its checkpoint) drives,
+    the expert labels. `job` = Trainer.job(track, round); runs in a worker process or the trainer's own."""
+    *learner_key, track = job
+    trainer, policy = build_learner(tuple(learner_key))
+    round_ = learner_key[-1]
     collect(
-        trainer.dagger_dir() / track,
-        trainer.dagger_config(track),
+        trainer.dagger_dir(round_) / track,
+        trainer.dagger_config(track, round_),
         trainer.recipe.dagger.episodes,
         progress=progress,
         policy=policy,
     )
 
 
-_LEARNER: list = []  # [(job, (trainer, policy))]: the one learner of this worker process
+_LEARNER: list = []  # [(key, (trainer, policy))]: the one learner of this process
 
 
-def _learner(job: tuple) -> tuple[Trainer, ExpertLabelledPolicy]:
-    """A worker process's trainer and DAgger policy, built once per process (job = Trainer.job(...)[:5])."""
-    if not _LEARNER or _LEARNER[0][0] != job:
-        trainer = Trainer(*job, progress=False)
-        trainer.encoder()
-        trainer.behaviour_cloning()  # finished: loads the checkpoint
-        policy = ExpertLabelledPolicy(ModelPolicy(trainer.base, seed=trainer.recipe.seed))
-        _LEARNER[:] = [(job, (trainer, policy))]
+def build_learner(key: tuple) -> tuple[Trainer, ExpertLabelledPolicy]:
+    """A trainer and the DAgger policy of one round (key = Trainer.job(...)[:6]: the trainer's arguments
+    and the round). The learner must be finished: it is loaded, never trained."""
+    *args, round_ = key
+    trainer = Trainer(*args, progress=False)
+    trainer.encoder()
+    path, chash = trainer.round_ckpt(round_ - 1)
+    if not is_finished(path, chash):
+        raise RuntimeError(f"DAgger round {round_}'s learner {path} is not trained")
+    trainer.load_base(path, chash)
+    return trainer, ExpertLabelledPolicy(ModelPolicy(trainer.base, seed=trainer.recipe.seed))
+
+
+def _learner(key: tuple) -> tuple[Trainer, ExpertLabelledPolicy]:
+    """A worker process's learner, built once per process and round."""
+    if not _LEARNER or _LEARNER[0][0] != key:
+        _LEARNER[:] = [(key, build_learner(key))]
     return _LEARNER[0][1]
 
 
@@ -663,10 +750,13 @@ def dagger_policy(job: tuple) -> ExpertLabelledPolicy:
     return _learner(job)[1]
 
 
-def run_dagger_workers(trainer: Trainer, tracks: list[str]) -> None:
-    """The DAgger collection in `trainer.workers` processes, one episode per task, longest routes first;
-    the data equal a one-process collection's (tokenbench.sim.collect_workers)."""
+def run_dagger_workers(trainer: Trainer, tracks: list[str], round_: int = 1) -> None:
+    """Round `round_`'s DAgger collection in `trainer.workers` processes, one episode per task, longest
+    routes first; the data equal a one-process collection's (tokenbench.sim.collect_workers)."""
     episodes = trainer.recipe.dagger.episodes
-    collections = [(trainer.dagger_dir() / t, trainer.dagger_config(t), episodes) for t in tracks]
-    collect_in_workers(collections, trainer.workers, partial(dagger_policy, trainer.job(tracks[0])[:5]),
-                       progress=trainer.progress, desc="DAgger collection")
+    collections = [
+        (trainer.dagger_dir(round_) / t, trainer.dagger_config(t, round_), episodes) for t in tracks
+    ]
+    collect_in_workers(collections, trainer.workers,
+                       partial(dagger_policy, trainer.job(tracks[0], round_)[:6]),
+                       progress=trainer.progress, desc=f"DAgger collection{trainer.round_label(round_)}")

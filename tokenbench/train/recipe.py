@@ -8,8 +8,8 @@ Stages (tokenbench/train/pipeline.py):
     0 data       collect expert episodes with the simulator if the data directory is empty
     1 encoder    perception pretraining (BEV occupancy at 2x the token grid + waypoints), then frozen
     2 all_token  proxy LLM + projector + head on the driving task with all tokens (behaviour cloning),
-                 then a DAgger round (`dagger`: the cloned model drives, the expert labels, training goes
-                 on over expert + these episodes), then frozen
+                 then DAgger rounds (`dagger`: the newest model drives, the expert labels, training goes
+                 on over expert + these episodes; one round by default), then frozen
                  (with `--llm PATH`: the checkpoint is frozen from the start; projector + head only)
     3 adapt      per reducer: projector + head + the reducer's own parameters, encoder and LLM frozen;
                  same data, steps, batch, learning rate and seed for every reducer
@@ -67,6 +67,15 @@ class DaggerRecipe:
     # against 51.5 for the uniform restart (docs/model.md "Recipe history").
     restart: bool = False
     optim: OptimRecipe = field(default_factory=lambda: OptimRecipe(steps=1200, batch=16, lr=1e-3))
+    # DAgger iterates: round r's learner is round r-1's result (round 1's: the behaviour-cloned model);
+    # each round collects `episodes` more per track (its seed offsets continue after the previous
+    # round's cycles) and trains `optim` on over expert + every round so far. Only the last round's
+    # model is the frozen all-token model; the earlier ones are kept as checkpoints (their learners).
+    rounds: int = 1
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1:
+            raise ValueError(f"dagger.rounds must be >= 1 (episodes = 0 turns DAgger off), got {self.rounds}")
 
 
 @dataclass(frozen=True)
