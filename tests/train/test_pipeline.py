@@ -460,6 +460,8 @@ def test_dagger_round2_pilot_script_runs_on_the_smoke_model(trained, tmp_path, m
     import importlib.util
     from pathlib import Path
 
+    from tokenbench.train.pipeline import torch_threads
+
     monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
     data, weights = trained
     # imported by name (not from its file): its learner factory is pickled for the collection workers
@@ -469,7 +471,8 @@ def test_dagger_round2_pilot_script_runs_on_the_smoke_model(trained, tmp_path, m
     out = tmp_path / "pilot"
     argv = ["--profile", "smoke", "--weights", str(weights), "--data", str(data), "--episodes", "1",
             "--tracks", "tiny", "--runs", "1", "--routes", "t01", "--workers", "1", "--out", str(out)]
-    assert module.main(argv) == 0
+    with torch_threads(torch.get_num_threads()):  # the pilot sets its own thread count
+        assert module.main(argv) == 0
     report = json.loads((out / "pilot.json").read_text())
     assert report["samples"]["round2"] > 0
     for side in ("round1", "round2"):
@@ -482,7 +485,8 @@ def test_dagger_round2_pilot_script_runs_on_the_smoke_model(trained, tmp_path, m
     stat = fitted.stat()
     # a rerun with a second run keeps the fit and run 0, and adds run 1
     argv[argv.index("--runs") + 1] = "2"
-    assert module.main(argv) == 0
+    with torch_threads(torch.get_num_threads()):
+        assert module.main(argv) == 0
     again = json.loads((out / "pilot.json").read_text())
     for side in ("round1", "round2"):
         assert again[side]["closed_loop"]["tiny"]["0"] == report[side]["closed_loop"]["tiny"]["0"]
@@ -568,3 +572,45 @@ def test_two_dagger_rounds_chain_their_learners(trained, tmp_path):
         torch.testing.assert_close(v, round1[f"head.{k}"].float())
     with pytest.raises(ValueError, match="rounds 1..2"):
         trainer.store("dagger3")
+
+
+def test_the_round2_pilot_trains_what_two_dagger_rounds_train(trained, tmp_path, monkeypatch):
+    """scripts/pilot_dagger_round2.py's model equals the pipeline's with recipe.dagger.rounds = 2 (same
+    round-2 episodes, samples in the same order, same fit, both on the pilot's 2 torch threads), so its
+    numbers stand for that recipe."""
+    import importlib
+    import shutil
+    from pathlib import Path
+
+    from tokenbench.train.checkpoints import dagger_round_path
+    from tokenbench.train.pipeline import Trainer, torch_threads
+
+    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[2] / "scripts"))
+    module = importlib.import_module("pilot_dagger_round2")
+    data, w = trained
+    d = Recipe.for_profile(P).dagger
+    pilot_data, out = tmp_path / "pilot-data", tmp_path / "pilot"
+    shutil.copytree(data, pilot_data)
+    argv = ["--profile", "smoke", "--weights", str(w), "--data", str(pilot_data), "--out", str(out),
+            "--episodes", str(d.episodes), "--seed", str(d.seed + 1),  # round 1 took one cycle from d.seed
+            "--tracks", "tiny", "--runs", "1", "--routes", "t01", "--workers", "1"]
+    with torch_threads(torch.get_num_threads()):  # the pilot sets its own thread count
+        assert module.main(argv) == 0
+    pilot = load_file(str(out / module.FIT_FILE))
+
+    two = dataclasses.replace(P, train={**P.train, "dagger": {**P.train["dagger"], "rounds": 2}})
+    root, copy = tmp_path / "w", tmp_path / "data"
+    shutil.copytree(w, root)
+    shutil.copytree(data, copy)
+    final = all_token_path(root, "proxy")
+    for suffix in (".safetensors", ".json"):
+        shutil.move(final.with_suffix(suffix), dagger_round_path(root, "proxy", 1).with_suffix(suffix))
+    trainer = Trainer(two, root, copy, None, "base", progress=False)
+    with torch_threads(2):
+        trainer.encoder()
+        trainer.all_token()
+    pipeline = load_file(str(final))
+    assert pilot.keys() == pipeline.keys()
+    for k in pilot:
+        torch.testing.assert_close(pilot[k], pipeline[k], rtol=0, atol=0, msg=k)
