@@ -19,6 +19,10 @@ This pilot:
     python scripts/pilot_dagger_round2.py --weights DIR [--data DIR] [--runs 3] [--tracks tiny,short,long]
                                           [--out DIR]
 
+The fit is what `tokenbench train` does with `Recipe.dagger.rounds = 2` (bit for bit on the smoke
+profile, tests/train/test_pipeline.py); this script measures it against the shipped model without
+retraining every reducer.
+
 Writes <out>/pilot.json and <out>/all-token-round2.safetensors (a pilot, never loaded by `tokenbench`).
 Rerunning resumes: the collection per episode, the fit if its file exists, closed-loop routes already in
 pilot.json are kept. No reducer is involved: stage 3 would train every reducer on the same aggregate.
