@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
-import statistics
 import time
 from contextlib import nullcontext
 from pathlib import Path
@@ -44,6 +43,7 @@ from tqdm import tqdm
 
 from tokenbench.agent import ModelPolicy
 from tokenbench.atomic import atomic_path, atomic_write_text
+from tokenbench.metrics import mean_std
 from tokenbench.profiles import get_profile
 from tokenbench.sim.collect import CollectConfig
 from tokenbench.sim.collect_workers import collect_in_workers
@@ -209,9 +209,8 @@ def main(argv: list[str] | None = None) -> int:
         table = {}
         for track in tracks:
             runs = {run: summary(routes) for run, routes in report[which]["closed_loop"][track].items()}
-            ds = [r["ds"] for r in runs.values()]
-            table[track] = {"runs": runs, "ds_mean": round(statistics.mean(ds), 2),
-                            "ds_std": round(statistics.pstdev(ds), 2)}
+            ds = mean_std([r["ds"] for r in runs.values()])  # sample std, as every table's
+            table[track] = {"runs": runs, "ds_mean": round(ds["mean"], 2), "ds_std": round(ds["std"], 2)}
         report[which]["closed_loop_summary"] = table
     write(report_path, report)
     print(json.dumps({w: report[w]["closed_loop_summary"] for w in MODELS}, indent=2))

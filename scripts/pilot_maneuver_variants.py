@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import statistics
 import time
 from pathlib import Path
 
@@ -38,6 +37,7 @@ from safetensors.torch import load_file, save_file
 
 from tokenbench.agent import ModelPolicy
 from tokenbench.atomic import atomic_path, atomic_write_text
+from tokenbench.metrics import mean_std
 from tokenbench.profiles import get_profile
 from tokenbench.sim.collect_workers import collect_in_workers
 from tokenbench.sim.dataset import load_episodes
@@ -154,8 +154,9 @@ def main(argv: list[str] | None = None) -> int:
             write(report_path, report)
     for side in models:
         ds = [r["ds"] for r in report[side]["closed_loop"].values()]
-        report[side]["closed_loop_ds"] = {"runs": len(ds), "mean": round(statistics.mean(ds), 2),
-                                          "std": round(statistics.pstdev(ds), 2)}
+        spread = mean_std(ds)  # sample std, as every table's
+        report[side]["closed_loop_ds"] = {"runs": len(ds), "mean": round(spread["mean"], 2),
+                                          "std": round(spread["std"], 2)}
     write(report_path, report)
     print(json.dumps(report, indent=2))
     return 0

@@ -2,7 +2,7 @@
 
 import pytest
 
-from tokenbench.metrics import MetricRules, RouteMonitor, StepFacts, summarize, summarize_runs
+from tokenbench.metrics import MetricRules, RouteMonitor, StepFacts, mean_std, summarize, summarize_runs
 from tokenbench.metrics.monitor import RouteResult
 
 DT = 0.1
@@ -139,3 +139,10 @@ def test_mean_and_std_over_runs():
     assert summarize_runs(runs[:1])["ds"]["std"] == 0.0
     with pytest.raises(ValueError):
         summarize([])
+
+
+def test_mean_std_is_the_sample_std_over_runs():
+    assert mean_std([65.3, 70.06, 64.83]) == pytest.approx({"mean": 66.73, "std": 2.8934}, abs=1e-3)
+    assert mean_std([5.0]) == {"mean": 5.0, "std": 0.0}
+    with pytest.raises(ValueError, match="no values"):
+        mean_std([])

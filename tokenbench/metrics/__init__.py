@@ -4,9 +4,9 @@ Nothing here knows about highway-env: the simulator turns its state into `StepFa
 (`tokenbench.sim.probe`), and `RouteMonitor` turns the sequence into a `RouteResult`.
 """
 
-from .aggregate import summarize, summarize_runs
+from .aggregate import mean_std, summarize, summarize_runs
 from .monitor import RouteMonitor, RouteResult, StepFacts
 from .rules import PENALTIES, MetricRules
 
-__all__ = ["PENALTIES", "MetricRules", "RouteMonitor", "RouteResult", "StepFacts", "summarize",
+__all__ = ["PENALTIES", "MetricRules", "RouteMonitor", "RouteResult", "StepFacts", "mean_std", "summarize",
            "summarize_runs"]

@@ -48,6 +48,14 @@ def summarize(results: Sequence[RouteResult]) -> dict[str, Any]:
     }
 
 
+def mean_std(values: Sequence[float]) -> dict[str, float]:
+    """Mean and sample std (ddof=1; 0.0 for a single value) of per-run values: the "± std" of every table."""
+    if not len(values):
+        raise ValueError("no values to summarise")
+    v = np.asarray(values, dtype=float)
+    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0}
+
+
 def summarize_runs(runs: Sequence[Sequence[RouteResult]]) -> dict[str, Any]:
     """Mean +- std over runs of the per-run means (std is 0.0 for a single run)."""
     if not runs:
@@ -55,7 +63,5 @@ def summarize_runs(runs: Sequence[Sequence[RouteResult]]) -> dict[str, Any]:
     per_run = [summarize(r) for r in runs]
     out: dict[str, Any] = {"runs": len(per_run), "per_run": per_run}
     for key in ("ds", "rc", "is"):
-        values = np.array([s[key] for s in per_run], dtype=float)
-        out[key] = {"mean": float(values.mean()),
-                    "std": float(values.std(ddof=1)) if len(values) > 1 else 0.0}
+        out[key] = mean_std([s[key] for s in per_run])
     return out
