@@ -24,6 +24,10 @@ profile, tests/train/test_pipeline.py); this script measures it against the ship
 retraining every reducer.
 
 Writes <out>/pilot.json and <out>/all-token-round2.safetensors (a pilot, never loaded by `tokenbench`).
+
+A record of the experiment that led to two rounds: since it the default profile runs
+`Recipe.dagger.rounds = 2` (its shipped all-token model is this fit, made by `tokenbench train`), so the
+script refuses a profile with more than one round; reproduce it at commit a7d7ce4.
 Rerunning resumes: the collection per episode, the fit if its file exists, closed-loop routes already in
 pilot.json are kept. No reducer is involved: stage 3 would train every reducer on the same aggregate.
 """
@@ -58,6 +62,7 @@ from tokenbench.train.collect import load_all
 from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store
 from tokenbench.train.evaluate import open_loop_errors
 from tokenbench.train.pipeline import Trainer, default_data_dir
+from tokenbench.train.recipe import Recipe
 
 MODELS = ("round1", "round2")
 FIT_FILE = "all-token-round2.safetensors"
@@ -133,6 +138,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(2)
     prof = get_profile(args.profile)
+    if Recipe.for_profile(prof).dagger.rounds != 1:  # the pilot's baseline is a one-round model
+        raise SystemExit(
+            f"this pilot measures against the one-DAgger-round recipe, but profile {prof.name!r} now runs "
+            f"{Recipe.for_profile(prof).dagger.rounds} rounds; reproduce it at commit a7d7ce4, whose shipped "
+            "weights are the one-round model"
+        )
     data = (args.data or default_data_dir(prof.name)).resolve()
     weights = args.weights.resolve()
     args.out.mkdir(parents=True, exist_ok=True)

@@ -22,6 +22,9 @@ Writes <out>/pilot.json and <out>/all-token-variants.safetensors (a pilot, not a
 it is never loaded by `tokenbench`). Rerunning resumes: the fit is loaded if its file exists, and
 closed-loop runs already in pilot.json are kept (so `--runs 3` after a `--runs 1` adds runs 1 and 2).
 All reducers would get the same data if the recipe adopted it; no reducer is involved here.
+
+It compares against the one-DAgger-round recipe of its day; since the default profile runs two rounds
+the script refuses a profile with more than one: reproduce it at commit a7d7ce4.
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ from tokenbench.train.collect import recipe_collections
 from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store, split_episodes
 from tokenbench.train.instruction_probe import instruction_probe
 from tokenbench.train.pipeline import Trainer, default_data_dir
+from tokenbench.train.recipe import Recipe
 
 KINDS = ("turn_left", "turn_right", "go_straight", "change_lane_left", "change_lane_right")
 
@@ -81,6 +85,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(2)
     prof = get_profile(args.profile)
+    if Recipe.for_profile(prof).dagger.rounds != 1:  # the pilot's baseline is a one-round model
+        raise SystemExit(
+            f"this pilot measures against the one-DAgger-round recipe, but profile {prof.name!r} now runs "
+            f"{Recipe.for_profile(prof).dagger.rounds} rounds; reproduce it at commit a7d7ce4, whose shipped "
+            "weights are the one-round model"
+        )
     data = args.data or default_data_dir(prof.name)
     args.out.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(prof, args.weights, data, None, "base", progress=True, workers=args.workers)

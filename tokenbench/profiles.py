@@ -57,7 +57,7 @@ class Profile:
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
-# Recipe overrides per profile (tokenbench.train.recipe.Recipe; the default profile uses its defaults).
+# Recipe overrides per profile (tokenbench.train.recipe.Recipe; `paper` uses its defaults).
 _SMOKE_TRAIN: dict[str, Any] = {
     "data": {"tracks": ["tiny"], "episodes": 3, "heldout_every": 3, "sample_stride": 2},
     "encoder": {"steps": 4, "batch": 8, "warmup": 1},
@@ -67,6 +67,12 @@ _SMOKE_TRAIN: dict[str, Any] = {
     "adapt_samples": 32,
     "eval_samples": 16,
 }
+
+# Two DAgger rounds (the recipe's default is one): in a pilot the second round drove `long` 9.5 DS and
+# `short` 4.5 DS better and `tiny` 6.6 DS worse than one round, on the same machine and seeds
+# (reports/pilot-dagger-round2, docs/model.md "Recipe history"); chosen on the three-track mean of the
+# all-token model, the same recipe for every reducer. `paper` keeps one round (nothing measured there).
+_DEFAULT_TRAIN: dict[str, Any] = {"dagger": {"rounds": 2}}
 
 PROFILES: dict[str, Profile] = {
     "smoke": Profile(
@@ -81,6 +87,7 @@ PROFILES: dict[str, Profile] = {
         budget=120, text_tokens=48,
         llm=LLMConfig(hidden=128, layers=4, heads=4, kv_heads=2, intermediate=344),
         llm_large=LLMConfig(hidden=256, layers=6, heads=8, kv_heads=4, intermediate=688),
+        train=_DEFAULT_TRAIN,
     ),
     "paper": Profile(
         name="paper", frames=30, frame_stride=1, tokens_per_frame=100, grid=(10, 10), dim=256,

@@ -455,6 +455,21 @@ def test_maneuver_variants_pilot_script_runs_on_the_smoke_model(trained, tmp_pat
     assert {p.name: p.stat().st_mtime_ns for p in weights.rglob("*.safetensors")} == before
 
 
+@pytest.mark.parametrize("name", ["pilot_dagger_round2", "pilot_maneuver_variants"])
+def test_pilots_refuse_a_profile_with_several_dagger_rounds(name, tmp_path, monkeypatch):
+    """Both pilots measure against a one-round model: with the default profile's two rounds they exit with
+    a message naming the commit to reproduce them at, before touching anything."""
+    import importlib
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[2] / "scripts"))
+    module = importlib.import_module(name)
+    out = tmp_path / "pilot"
+    with pytest.raises(SystemExit, match="a7d7ce4"):
+        module.main(["--profile", "default", "--weights", str(tmp_path / "w"), "--out", str(out)])
+    assert not (out / "pilot.json").exists()
+
+
 def test_dagger_round2_pilot_script_runs_on_the_smoke_model(trained, tmp_path, monkeypatch):
     """scripts/pilot_dagger_round2.py end to end on the smoke weights: one round-2 episode, one route."""
     import importlib.util
@@ -503,8 +518,9 @@ def test_dagger_rounds_must_be_positive():
 
 
 def test_shipped_default_checkpoints_keep_their_config_hashes(tmp_path):
-    """Every shipped checkpoint's stored hash is the one the current code computes: a recipe field added
-    with a neutral default (DAgger rounds = 1, variants = 0) must not move any of them."""
+    """Every shipped checkpoint's stored hash is the one the current code computes (the encoder, behaviour
+    cloning, every DAgger round's model, every adapter): a recipe field added with a neutral default
+    (variants = 0) must not move any of them."""
     from tokenbench.train.checkpoints import read_meta
     from tokenbench.train.pipeline import PACKAGED_WEIGHTS, Trainer, with_reducer
 
@@ -512,7 +528,8 @@ def test_shipped_default_checkpoints_keep_their_config_hashes(tmp_path):
     if not encoder_path(root).exists():
         pytest.skip(f"no shipped default weights in {root}")
     trainer = Trainer(get_profile("default"), root, tmp_path, None, "base", progress=False)
-    for path, chash in (trainer.encoder_ckpt(), trainer.behaviour_cloning_ckpt(), trainer.all_token_ckpt()):
+    rounds = [trainer.round_ckpt(r) for r in range(trainer.recipe.dagger.rounds + 1)]  # BC .. all-token
+    for path, chash in (trainer.encoder_ckpt(), *rounds):
         assert read_meta(path)["config_hash"] == chash, path
     shipped = sorted(all_token_path(root, "proxy").parent.glob("adapt/*.safetensors"))
     assert shipped
