@@ -334,8 +334,64 @@ def test_sample_and_feature_concatenation_shift_the_second_part():
     assert joined.frame_index[:, 0].tolist() == [0, 1, 2, 3, 4, 5, 6]
     feats = FeatureBank.concat(bank(5, 0.0), bank(2, 1.0))
     assert len(feats) == 7 and feats.window(joined.frame_index[-1:]).tokens.eq(1.0).all()
+    three = FeatureBank.concat(bank(5, 0.0), bank(2, 1.0), bank(1, 2.0))  # = concat(concat(a, b), c)
+    assert torch.equal(three.tokens, FeatureBank.concat(feats, bank(1, 2.0)).tokens)
+    with pytest.raises(ValueError, match="at least one"):
+        FeatureBank.concat()
     with pytest.raises(ValueError, match="text lengths"):
         SampleSet.concat(samples(0, 2), samples(0, 2, text=5), 2)
+
+
+def test_frame_store_holds_the_frames_once(tmp_path):
+    """The episodes' arrays become views of the store's joined tensors (same values, no second copy)."""
+    import numpy as np
+
+    from tokenbench.sim.dataset import load_episodes
+    from tokenbench.train.data import FrameStore
+
+    data = write_synthetic_episodes(tmp_path / "data", episodes=3, steps=5)
+    before = [{k: v.copy() for k, v in ep.arrays.items()} for ep in load_episodes(data)]
+    episodes = load_episodes(data)
+    store = FrameStore.from_episodes(episodes)
+    for ep, start, old in zip(episodes, store.offsets, before, strict=True):
+        for name in ("rgb", "bev", "speed", "waypoints"):
+            assert np.array_equal(ep.arrays[name], old[name])
+            assert np.shares_memory(ep.arrays[name], getattr(store, name).numpy())
+            assert np.array_equal(getattr(store, name)[start : start + ep.steps].numpy(), old[name])
+
+
+def test_stage3_parent_drops_its_data_before_starting_workers(trained, tmp_path, monkeypatch):
+    """With --workers N the parent only waits: it frees its frames and features first (a parent holding
+    every frame of two DAgger rounds beside two workers was killed for memory)."""
+    import shutil
+
+    from tokenbench.train import pipeline
+
+    _, w = trained
+    fresh = tmp_path / "w"
+    shutil.copytree(w, fresh)
+    shutil.rmtree(fresh / "proxy" / "adapt")
+    seen = {}
+
+    def fake_run_workers(prof, todo, *args):
+        seen["todo"] = todo
+        seen["cached"] = [t for t in list(pipeline._TRAINERS_SEEN) if t._banks or t._samples or t._stores]
+
+    created = []
+    real_init = pipeline.Trainer.__init__
+
+    def spy_init(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        created.append(self)
+
+    monkeypatch.setattr(pipeline.Trainer, "__init__", spy_init)
+    monkeypatch.setattr(pipeline, "_TRAINERS_SEEN", created, raising=False)
+    monkeypatch.setattr(pipeline, "run_workers", fake_run_workers)
+    data = trained[0]
+    ensure_trained(P, ["random", "storm"], "finetune", data_dir=data, weights_dir=fresh, progress=False,
+                   workers=2)
+    assert seen["todo"] == ["random", "storm"]
+    assert created and seen["cached"] == []
 
 
 def test_dagger_collection_in_worker_processes_equals_one_process(trained, tmp_path):

@@ -58,7 +58,12 @@ class FrameStore:
             total += ep.steps
 
         def cat(name: str) -> Tensor:
-            return torch.from_numpy(np.concatenate([ep.arrays[name] for ep in episodes], axis=0))
+            joined = torch.from_numpy(np.concatenate([ep.arrays[name] for ep in episodes], axis=0))
+            # Each episode's array becomes a view of the joined one, so the frames are held once and not
+            # twice (with two DAgger rounds the images alone are ~4 GB; stage-3 workers each hold them).
+            for ep, start in zip(episodes, offsets, strict=True):
+                ep.arrays[name] = joined[start : start + ep.steps].numpy()
+            return joined
 
         return FrameStore(
             rgb=cat("rgb"),
@@ -176,12 +181,14 @@ class FeatureBank:
         return int(self.tokens.shape[0])
 
     @staticmethod
-    def concat(first: FeatureBank, second: FeatureBank) -> FeatureBank:
-        """Frames of `first`, then those of `second` (ids shifted by len(first))."""
+    def concat(*banks: FeatureBank) -> FeatureBank:
+        """The frames of every bank, in order (a bank's ids shift by the frame count of those before it)."""
+        if not banks:
+            raise ValueError("FeatureBank.concat needs at least one bank")
         return FeatureBank(
-            torch.cat([first.tokens, second.tokens]),
-            torch.cat([first.attn_received, second.attn_received]),
-            torch.cat([first.keys, second.keys]),
+            torch.cat([b.tokens for b in banks]),
+            torch.cat([b.attn_received for b in banks]),
+            torch.cat([b.keys for b in banks]),
         )
 
     def window(self, frame_index: Tensor) -> FrameTokens:

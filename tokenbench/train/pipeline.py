@@ -23,6 +23,7 @@ torch thread each; the single-process stages use `recipe.threads` (0 = every cor
 from __future__ import annotations
 
 import copy
+import gc
 import json
 import os
 import shutil
@@ -325,10 +326,10 @@ class Trainer:
     def bank(self, split: str) -> FeatureBank:
         """Frozen-encoder features of every frame of a split, cached under <data>/cache/."""
         if split.startswith("train+dagger") and split not in self._banks:
-            round_ = self.dagger_round_of(split)
-            self._banks[split] = FeatureBank.concat(
-                self.bank(self.aggregate(round_ - 1)), self.bank(f"dagger{round_}")
-            )
+            # one concatenation of the parts, the aggregates of earlier rounds not cached (each would be
+            # another copy of most of the frames)
+            parts = ["train"] + [f"dagger{r}" for r in range(1, self.dagger_round_of(split) + 1)]
+            self._banks[split] = FeatureBank.concat(*(self.bank(part) for part in parts))
         if split not in self._banks:
             _, ehash = self.encoder_ckpt()
             name = self.dagger_dir(self.dagger_round_of(split)).name if split.startswith("dagger") else split
@@ -351,6 +352,12 @@ class Trainer:
                 )
             self._banks[split] = bank
         return self._banks[split]
+
+    def release_data(self) -> None:
+        """Drop the cached frames, features and samples (reloaded from disk if needed again): the
+        stage-3 parent waits on its workers, each of which loads its own."""
+        self._stores, self._dagger_stores, self._banks, self._samples = None, {}, {}, {}
+        gc.collect()
 
     # ---------------------------------------------------------------- stage 1
     def encoder(self) -> None:
@@ -665,6 +672,7 @@ def ensure_trained(
         if workers > 1 and len(todo) > 1:
             # cache features before the workers start
             trainer.bank(trainer.adapt_split), trainer.bank("heldout")
+            trainer.release_data()  # the parent and N workers each holding every frame ran out of memory
             run_workers(prof, todo, budget, root, data, llm, llm_size, workers)
         else:
             for rid in todo:
