@@ -50,10 +50,11 @@ class OptimRecipe:
 
 @dataclass(frozen=True)
 class DaggerRecipe:
-    # One DAgger round (Ross, Gordon & Bagnell 2011) after behaviour cloning: the cloned all-token model
-    # drives `episodes` episodes per recipe track (cycling over its routes; seed offsets from `seed`, apart
-    # from the expert data's and the evaluation's) while the privileged expert labels every step; the
-    # all-token model is then trained for `optim` on the aggregate, expert + DAgger samples. Why: the
+    # DAgger (Ross, Gordon & Bagnell 2011) after behaviour cloning. Per round (`rounds`, below; the default
+    # profile runs 2): the newest all-token model drives `episodes` episodes per recipe track (cycling
+    # over its routes; seed offsets from `seed`, apart from the expert data's and the evaluation's) while
+    # the privileged expert labels every step; the all-token model is then trained for `optim` on the
+    # aggregate, expert + DAgger samples. Why: the
     # cloned policy never saw the states its own mistakes lead to (close behind a slower car) and did not
     # brake there (docs/model.md "Recipe history"). Stage 3 trains every reducer on the same aggregate.
     # 0 episodes = behaviour cloning only.
@@ -71,6 +72,8 @@ class DaggerRecipe:
     # each round collects `episodes` more per track (its seed offsets continue after the previous
     # round's cycles) and trains `optim` on over expert + every round so far. Only the last round's
     # model is the frozen all-token model; the earlier ones are kept as checkpoints (their learners).
+    # 1 here (checkpoints from before the field keep their hashes); tokenbench/profiles.py sets 2 for
+    # `default` (a second round drove `long` better: docs/model.md "Recipe history").
     rounds: int = 1
 
     def __post_init__(self) -> None:
