@@ -371,21 +371,18 @@ def test_stage3_parent_drops_its_data_before_starting_workers(trained, tmp_path,
     fresh = tmp_path / "w"
     shutil.copytree(w, fresh)
     shutil.rmtree(fresh / "proxy" / "adapt")
-    seen = {}
-
-    def fake_run_workers(prof, todo, *args):
-        seen["todo"] = todo
-        seen["cached"] = [t for t in list(pipeline._TRAINERS_SEEN) if t._banks or t._samples or t._stores]
-
-    created = []
+    seen, created = {}, []
     real_init = pipeline.Trainer.__init__
 
     def spy_init(self, *args, **kwargs):
         real_init(self, *args, **kwargs)
         created.append(self)
 
+    def fake_run_workers(prof, todo, *args):
+        seen["todo"] = todo
+        seen["cached"] = [t for t in created if t._banks or t._samples or t._stores]
+
     monkeypatch.setattr(pipeline.Trainer, "__init__", spy_init)
-    monkeypatch.setattr(pipeline, "_TRAINERS_SEEN", created, raising=False)
     monkeypatch.setattr(pipeline, "run_workers", fake_run_workers)
     data = trained[0]
     ensure_trained(P, ["random", "storm"], "finetune", data_dir=data, weights_dir=fresh, progress=False,
