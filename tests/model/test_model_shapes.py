@@ -5,7 +5,7 @@ import torch
 
 from tokenbench.model import FrameTokens, build_mllm
 from tokenbench.model.mllm import visual_positions
-from tokenbench.model.text import SentencePieceTokenizer, pad_batch
+from tokenbench.model.text import SentencePieceTokenizer, pad_batch, trim_padding
 from tokenbench.profiles import get_profile
 
 P = get_profile("smoke")
@@ -96,6 +96,34 @@ def test_tokenizer_pads_truncates_and_falls_back_to_bytes():
         pad_batch([[]], 4, 0)
     with pytest.raises(TypeError):
         tok.encode("not a list", 4)
+
+
+def test_trim_padding_keeps_the_longest_real_row():
+    ids, mask = pad_batch([[5, 6, 7], [8]], 6, 0)
+    t_ids, t_mask = trim_padding(ids, mask)
+    assert t_ids.tolist() == [[5, 6, 7], [8, 0, 0]]
+    assert t_mask.tolist() == [[True, True, True], [True, False, False]]
+    with pytest.raises(ValueError, match="padding"):
+        trim_padding(ids, torch.zeros_like(mask))
+    with pytest.raises(ValueError, match=r"\[B, L\]"):
+        trim_padding(ids[:, :3], mask)
+
+
+@pytest.mark.parametrize("reducer", ["all", "random", "qformer", "storm"])
+def test_trimmed_text_gives_the_padded_waypoints(reducer, sensors):
+    """Dropping the text padding (what the streaming driver does) changes nothing but float noise."""
+    torch.manual_seed(0)
+    model = build_mllm(P, reducer).eval()
+    two = [x[:2] for x in sensors]
+    with torch.inference_mode():
+        frames = FrameTokens.cat([model.encode_frame(*two) for _ in range(P.frames)])
+    ids, mask = model.encode_text(["turn left at the next intersection", "stop"])
+    assert not mask.all()  # the profile's text length leaves padding to drop
+    with torch.inference_mode():
+        g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+        padded = model.forward_tokens(frames, ids, mask, generator=g1)
+        trimmed = model.forward_tokens(frames, *trim_padding(ids, mask), generator=g2)
+    torch.testing.assert_close(trimmed, padded, rtol=1e-5, atol=1e-5)
 
 
 def test_example_inputs_run_one_streaming_step():

@@ -61,6 +61,8 @@ def test_step_by_step_equals_batch_pass(reducer):
         ids, mask = model.encode_text([instruction] * steps)
         batched = model.forward_tokens(batch, ids, mask).numpy()
     np.testing.assert_allclose(streamed, batched, rtol=1e-4, atol=1e-4)
+    # the driver ran the instruction without its padding (the batch pass above kept it)
+    assert driver._mask.all() and driver._mask.shape[1] < mask.shape[1]
 
     # a reset starts a new episode: the first step again sees its own frame replicated
     driver.reset()

@@ -39,7 +39,7 @@ from .encoder import DrivingEncoder, FrameTokens
 from .head import WaypointHead
 from .llm import run_decoder
 from .projector import Projector
-from .text import TextTokenizer
+from .text import TextTokenizer, trim_padding
 
 
 @dataclass
@@ -261,7 +261,8 @@ class DrivingMLLM(nn.Module):
             attn_received=torch.full((batch, n_hist), 0.01),
             keys=torch.randn(batch, n_hist, dk, generator=g),
         ).to(device)
-        text_ids, text_mask = self.encode_text(["follow the road and keep your lane"] * batch)
+        # trimmed as the streaming driver trims it: cost is measured on the step the agent runs
+        text_ids, text_mask = trim_padding(*self.encode_text(["follow the road and keep your lane"] * batch))
         return dict(
             rgb=rgb.to(device),
             bev=bev.to(device),

@@ -24,6 +24,7 @@ from torch import Tensor
 
 from .encoder import FrameTokens
 from .mllm import DrivingMLLM
+from .text import trim_padding
 
 
 def window_steps(step: int, frames: int, stride: int) -> list[int]:
@@ -71,7 +72,9 @@ class StreamingDriver:
     """One episode at a time: `reset()`, then `step(rgb, bev, speed, instruction)` -> waypoints [10, 2].
 
     Inputs are numpy arrays in the simulator's layout (tokenbench.sim.spec); the instruction's tokens are
-    re-encoded only when its text changes.
+    re-encoded only when its text changes, and its right padding is dropped (`trim_padding`: exact,
+    since padding comes after the position the head reads, and it lets the LLM use SDPA's causal
+    kernel). Training batches and the cost step keep the profile's full text length.
     """
 
     def __init__(self, model: DrivingMLLM) -> None:
@@ -106,7 +109,7 @@ class StreamingDriver:
         )
         self.history.push(frame)
         if instruction != self._text:
-            self._ids, self._mask = self.model.encode_text([instruction])
+            self._ids, self._mask = trim_padding(*self.model.encode_text([instruction]))
             self._text = instruction
         wp = self.model.forward_tokens(self.history.window(), self._ids, self._mask, generator=generator)
         return wp[0].float().cpu().numpy().astype(np.float32)

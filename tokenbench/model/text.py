@@ -53,6 +53,23 @@ def pad_batch(pieces: Sequence[Sequence[int]], max_len: int, pad_id: int) -> tup
     return ids, mask
 
 
+def trim_padding(ids: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Drop the trailing columns that are padding in every row: (ids, mask) [B, L] -> [B, L'], L' <= L.
+
+    Exact for the driving MLLM (text after the visual tokens, causal mask, head reading the last real
+    token): padding only ever comes after what is read. It matters for speed: with no padding left, the
+    attention mask is all ones and transformers can use SDPA's causal kernel instead of a materialised
+    4-D mask (the all-token step on the default profile: about 50 -> 34 ms of its LLM pass on one core).
+    """
+    if ids.shape != mask.shape or mask.dim() != 2:
+        raise ValueError(f"ids and mask must both be [B, L], got {tuple(ids.shape)} and {tuple(mask.shape)}")
+    real = mask.any(dim=0).nonzero()
+    if real.numel() == 0:
+        raise ValueError("trim_padding: every text position is padding")
+    keep = int(real.max()) + 1
+    return ids[:, :keep], mask[:, :keep]
+
+
 class SentencePieceTokenizer:
     """Our instruction tokenizer. Each instruction is encoded as [BOS] pieces (no EOS)."""
 
