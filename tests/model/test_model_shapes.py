@@ -126,6 +126,27 @@ def test_trimmed_text_gives_the_padded_waypoints(reducer, sensors):
     torch.testing.assert_close(trimmed, padded, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("reducer", ["all", "storm"])
+def test_right_padding_needs_no_attention_mask(reducer, sensors):
+    """Run with the padding masked (the literal definition) or not (what the model does): the hidden
+    states at every real position, and so the waypoints, are the same."""
+    from tokenbench.model.llm import run_decoder
+
+    torch.manual_seed(0)
+    model = build_mllm(P, reducer).eval()
+    two = [x[:2] for x in sensors]
+    with torch.inference_mode():
+        frames = FrameTokens.cat([model.encode_frame(*two) for _ in range(P.frames)])
+        ids, mask = model.encode_text(["turn left at the next intersection", "stop"])
+        inputs = model.llm_inputs(frames, ids, mask)
+        assert inputs.attention_mask.all() and not inputs.padding_mask.all()
+        args = (model.llm, inputs.inputs_embeds, inputs.position_ids)
+        masked, unmasked = run_decoder(*args, inputs.padding_mask), run_decoder(*args, inputs.attention_mask)
+    real = inputs.padding_mask.bool()
+    torch.testing.assert_close(unmasked[real], masked[real], rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(unmasked[~real], masked[~real])  # only the unread padded rows differ
+
+
 def test_example_inputs_run_one_streaming_step():
     model = build_mllm(P, "storm")
     inputs = model.example_inputs(batch=2)

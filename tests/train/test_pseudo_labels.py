@@ -28,7 +28,7 @@ def eager_attention(model, frames, ids, mask):
     out = decoder_of(eager)(
         inputs_embeds=inputs.inputs_embeds,
         position_ids=inputs.position_ids,
-        attention_mask=inputs.attention_mask,
+        attention_mask=inputs.padding_mask,  # the literal definition: padded keys masked
         output_attentions=True,
         use_cache=False,
     )

@@ -52,11 +52,24 @@ class LLMInputs:
     ctx: reducers.Context
 
     @property
-    def attention_mask(self) -> Tensor:
-        """[B, K+L] long: 1 on the visual tokens and the real text tokens."""
+    def padding_mask(self) -> Tensor:
+        """[B, K+L] long: 1 on the visual tokens and the real text tokens, 0 on the text padding."""
         mask = self.text_mask
         ones = torch.ones(mask.shape[0], self.visual_count, dtype=torch.long, device=mask.device)
         return torch.cat([ones, mask.long()], dim=1)
+
+    @property
+    def attention_mask(self) -> Tensor:
+        """[B, K+L] long, all ones: the mask the LLM is run with.
+
+        The padding is masking nothing that matters: it is on the right, so under the causal mask no real
+        position attends to it, and nothing reads a padded position (the head reads the last real token;
+        the pseudo-labels drop padded query rows). The outputs at real positions are therefore the
+        same with or without a padding mask, and without one transformers can use SDPA's causal kernel
+        instead of a materialised 4-D mask (a batch-16 training step of the all-token model about 1.28x
+        faster on one core: benchmarks/test_padding_bench.py).
+        """
+        return torch.ones_like(self.padding_mask)
 
 
 def visual_positions(

@@ -59,7 +59,8 @@ def trim_padding(ids: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
     Exact for the driving MLLM (text after the visual tokens, causal mask, head reading the last real
     token): padding only ever comes after what is read. It matters for speed: with no padding left, the
     attention mask is all ones and transformers can use SDPA's causal kernel instead of a materialised
-    4-D mask (the all-token step on the default profile: about 50 -> 34 ms of its LLM pass on one core).
+    4-D mask (the default profile's all-token step without its encoder: about 1.25x faster on one core,
+    benchmarks/test_padding_bench.py).
     """
     if ids.shape != mask.shape or mask.dim() != 2:
         raise ValueError(f"ids and mask must both be [B, L], got {tuple(ids.shape)} and {tuple(mask.shape)}")
