@@ -109,9 +109,8 @@ def test_trim_padding_keeps_the_longest_real_row():
         trim_padding(ids[:, :3], mask)
 
 
-@pytest.mark.parametrize("reducer", ["all", "random", "qformer", "storm"])
-def test_trimmed_text_gives_the_padded_waypoints(reducer, sensors):
-    """Dropping the text padding (what the streaming driver does) changes nothing but float noise."""
+def padded_pair(reducer, sensors):
+    """A smoke-profile model, a T-frame window of 2 samples and two instructions of different lengths."""
     torch.manual_seed(0)
     model = build_mllm(P, reducer).eval()
     two = [x[:2] for x in sensors]
@@ -119,6 +118,13 @@ def test_trimmed_text_gives_the_padded_waypoints(reducer, sensors):
         frames = FrameTokens.cat([model.encode_frame(*two) for _ in range(P.frames)])
     ids, mask = model.encode_text(["turn left at the next intersection", "stop"])
     assert not mask.all()  # the profile's text length leaves padding to drop
+    return model, frames, ids, mask
+
+
+@pytest.mark.parametrize("reducer", ["all", "random", "qformer", "storm"])
+def test_trimmed_text_gives_the_padded_waypoints(reducer, sensors):
+    """Dropping the text padding (what the streaming driver does) changes nothing but float noise."""
+    model, frames, ids, mask = padded_pair(reducer, sensors)
     with torch.inference_mode():
         g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
         padded = model.forward_tokens(frames, ids, mask, generator=g1)
@@ -132,12 +138,8 @@ def test_right_padding_needs_no_attention_mask(reducer, sensors):
     states at every real position, and so the waypoints, are the same."""
     from tokenbench.model.llm import run_decoder
 
-    torch.manual_seed(0)
-    model = build_mllm(P, reducer).eval()
-    two = [x[:2] for x in sensors]
+    model, frames, ids, mask = padded_pair(reducer, sensors)
     with torch.inference_mode():
-        frames = FrameTokens.cat([model.encode_frame(*two) for _ in range(P.frames)])
-        ids, mask = model.encode_text(["turn left at the next intersection", "stop"])
         inputs = model.llm_inputs(frames, ids, mask)
         assert inputs.attention_mask.all() and not inputs.padding_mask.all()
         args = (model.llm, inputs.inputs_embeds, inputs.position_ids)

@@ -69,7 +69,8 @@ class LLMInputs:
         instead of a materialised 4-D mask (a batch-16 training step of the all-token model about 1.28x
         faster on one core: benchmarks/test_padding_bench.py).
         """
-        return torch.ones_like(self.padding_mask)
+        b, length = self.text_mask.shape
+        return torch.ones(b, self.visual_count + length, dtype=torch.long, device=self.text_mask.device)
 
 
 def visual_positions(
