@@ -47,12 +47,13 @@ def _report(name, paired):
 
 def test_inference_trimmed_text_vs_padded_and_masked(setup):
     from tokenbench.cost.timing import paired_timing
+    from tokenbench.model import FrameTokens
     from tokenbench.model.llm import run_decoder
     from tokenbench.model.text import trim_padding
 
     model, frames = setup
     model.eval()
-    one = frames.__class__(frames.tokens[:1], frames.attn_received[:1], frames.keys[:1])
+    one = FrameTokens(frames.tokens[:1], frames.attn_received[:1], frames.keys[:1])
     ids, mask = model.encode_text(["follow the road and keep your lane"])
     trimmed = trim_padding(ids, mask)
 

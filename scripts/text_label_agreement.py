@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 from safetensors import safe_open
 
+from tokenbench.sim.dataset import read_manifest
+
 HIGHWAY_ROUTES = (
     {f"l{i:02d}" for i in range(1, 11)}
     | {f"s{i:02d}" for i in range(12, 17)}
@@ -70,14 +72,20 @@ def main() -> None:
     ap.add_argument("--top", type=int, default=6, help="kinds shown per source, most samples first")
     args = ap.parse_args()
     sources = [args.data / t for t in ("long", "short", "tiny")] + sorted(args.data.glob("dagger-*"))
+    shown_any = False
     for src in sources:
-        stats = kind_stats(sorted(src.glob("**/episodes/*.safetensors")))
+        # the episodes each manifest lists (a DAgger round keeps one data directory per track)
+        manifests = [m.parent for m in sorted(src.glob("**/manifest.json"))]
+        stats = kind_stats([p for root in manifests for p in read_manifest(root).paths()])
         if not stats:
             continue
+        shown_any = True
         print(f"== {src.name} (highway routes)")
         for kind, (n, left, right) in sorted(stats.items(), key=lambda kv: -kv[1][0])[: args.top]:
             print(f"   {kind:28s} n={n:6d}  label > {SIDE_M:.0f} m left {100 * left / n:5.1f} %"
                   f"  right {100 * right / n:5.1f} %")
+    if not shown_any:
+        raise SystemExit(f"{args.data}: no manifest-listed highway episodes (long, short, tiny, dagger-*)")
 
 
 if __name__ == "__main__":
