@@ -107,3 +107,85 @@ def test_unknown_class_and_malformed_bank(tmp_path):
     bad.write_text('format_version = 1\n[classes.x]\ngroup = "navigation"\ntexts = ["a", "b"]\n')
     with pytest.raises(InstructionBankError, match=f"{bad}.*at least 4"):
         _parse_bank(bad)
+
+
+def test_a_lane_change_is_kept_until_done():
+    """t12 changes one lane left (path transition 10-60 m; "follow the lane" at 80 m). An ego still a lane
+    to the right (lateral +4 m) keeps the lane change's own words, until back within 1 m of the lane."""
+    route = {r.id: r for r in load_track("tiny")}["t12"]
+    nav, _ = _navigator(route, 0, p=0.0)
+    first = nav.update(0.0, 0)
+    assert first.kind == "change_lane_left" and not first.correction
+    kept = nav.update(85.0, 1, lateral=4.0)
+    assert (kept.kind, kept.text, kept.correction) == ("change_lane_left", first.text, True)
+    assert nav.update(90.0, 2, lateral=1.5).text == first.text  # not back in the lane yet (hysteresis)
+    done = nav.update(95.0, 3, lateral=0.5)
+    assert done.kind == "follow_lane" and not done.correction
+    assert nav.update(100.0, 4, lateral=1.5).kind == "follow_lane"  # within half a lane: no new command
+    drift = nav.update(105.0, 5, lateral=-2.5)  # now a lane to the left of the route lane... there is none
+    assert drift.kind == "follow_lane"  # lane 0 has no lane on its left: off the road, not in a lane
+    # the same ego on time in its lane is simply told to follow it
+    nav2, _ = _navigator(route, 0, p=0.0)
+    nav2.update(0.0, 0)
+    assert nav2.update(85.0, 1, lateral=0.3).kind == "follow_lane"
+
+
+def test_a_drift_into_another_lane_gets_a_fresh_lane_change_back():
+    route = {r.id: r for r in load_track("short")}["s15"]  # 3 lanes, starts in the middle one
+    nav, _ = _navigator(route, 1, p=0.0)
+    assert nav.update(0.0, 0).kind == "follow_lane"
+    back = nav.update(20.0, 1, lateral=-3.0)  # a lane to the left of the route's: change right
+    assert back.kind == "change_lane_right" and back.correction
+    assert back.text in load_bank()["change_lane_right"].texts
+    assert nav.update(25.0, 2, lateral=-1.2).text == back.text
+    assert nav.update(30.0, 3, lateral=-0.2).kind == "follow_lane"
+
+
+def test_a_kept_lane_change_hides_the_event_without_a_misleading_roll():
+    route = {r.id: r for r in load_track("tiny")}["t12"]
+    nav, _ = _navigator(route, 0, p=1.0)  # every *change* of instruction would be misleading
+    nav.update(0.0, 0)
+    for k in range(1, MISLEADING_STEPS + 2):
+        nav.update(0.5 * k, k)  # the first instruction's misleading command runs out
+    kept = nav.update(85.0, 30, lateral=4.0)
+    assert kept.kind == "change_lane_left" and not kept.misleading
+    assert nav.update(95.0, 31, lateral=0.0).misleading  # the route's "follow the lane" shows: a change
+
+
+def test_no_lane_corrections_off_the_freeway():
+    route = {r.id: r for r in load_track("tiny")}["t01"]  # intersection
+    nav, _ = _navigator(route, 0, p=0.0)
+    nav.update(0.0, 0)
+    assert not nav.update(10.0, 1, lateral=4.0).correction
+
+
+class _LaneKeeper:
+    """Drives along whatever lane it is in at 15 m/s: never makes the route's lane changes."""
+
+    privileged = True
+    name = "lane-keeper"
+
+    def reset(self, route, episode_seed: int = 0) -> None:
+        pass
+
+    def act(self, obs):
+        from tokenbench.sim.expert import to_ego_frame
+        from tokenbench.sim.spec import WAYPOINT_DT, WAYPOINTS
+
+        ego = obs.privileged.ego
+        s, _ = ego.lane.local_coordinates(ego.position)
+        ahead = [ego.lane.position(s + 15.0 * WAYPOINT_DT * k, 0.0) for k in range(1, WAYPOINTS + 1)]
+        return to_ego_frame(np.asarray(ahead), np.asarray(ego.position, float), float(ego.heading))
+
+
+def test_in_closed_loop_an_ego_that_misses_its_lane_change_is_still_told_to_make_it(monkeypatch):
+    from tokenbench.sim.episode import run_route
+
+    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
+    route = {r.id: r for r in load_track("tiny")}["t12"]  # change left at 0 m, "follow the lane" at 80
+    _, episode = run_route(route, _LaneKeeper(), record=True)
+    info, shown = episode.meta["instruction_info"], episode.arrays["instruction_index"]
+    kinds = [info[i]["kind"] for i in shown]
+    x = episode.arrays["pose"][:, 0]
+    late = [k for k, xi in zip(kinds, x) if xi > 20.0 + 85.0]  # past the route's "follow the lane"
+    assert late and all(k == "change_lane_left" for k in late)

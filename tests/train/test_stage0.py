@@ -1,10 +1,14 @@
 """Stage 0: which collections a recipe makes, how a data directory is filled, and the data hash."""
 
 import dataclasses
+import json
+
+import pytest
 
 from tokenbench.profiles import get_profile
-from tokenbench.sim.collect import CollectConfig, collect
-from tokenbench.sim.dataset import read_manifest
+from tokenbench.sim.collect import CollectConfig, CollectionConfigError, collect
+from tokenbench.sim.dataset import config_hash, read_manifest
+from tokenbench.sim.instructions import NAVIGATOR_VERSION
 from tokenbench.train.collect import ensure_data, recipe_collections
 from tokenbench.train.hashes import data_key, encoder_hash
 from tokenbench.train.recipe import Recipe, apply_overrides
@@ -42,7 +46,27 @@ def test_a_users_own_collection_is_used_as_it_is(tmp_path, monkeypatch):
 def test_variants_enter_the_data_hash_only_when_there_are_any():
     base = Recipe()
     assert "variants" not in data_key(base)  # the checkpoints trained before variants keep their hashes
-    assert data_key(base) == {k: v for k, v in dataclasses.asdict(base.data).items() if k != "variants"}
+    expected = {k: v for k, v in dataclasses.asdict(base.data).items() if k != "variants"}
+    assert data_key(base) == expected | {"navigator": NAVIGATOR_VERSION}
     with_variants = dataclasses.replace(base, data=dataclasses.replace(base.data, variants=16))
     profile = get_profile("default")
     assert encoder_hash(profile, with_variants) != encoder_hash(profile, base)
+
+
+def test_a_stage0_collection_from_another_navigator_is_refused(tmp_path, monkeypatch):
+    """Episodes whose instructions an older navigator chose are not mixed into training, even finished."""
+    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
+    data = tmp_path / "data"
+    ensure_data(data, recipe(), progress=False)
+    manifest_file = data / "tiny" / "manifest.json"
+    manifest = json.loads(manifest_file.read_text())
+    manifest["config"]["navigator"] = NAVIGATOR_VERSION - 1
+    manifest["config_hash"] = config_hash(manifest["config"])
+    manifest_file.write_text(json.dumps(manifest))
+    with pytest.raises(CollectionConfigError, match="navigator"):
+        ensure_data(data, recipe(), progress=False)
+
+
+def test_the_navigator_version_enters_the_collection_and_the_data_hash():
+    assert CollectConfig(track="tiny").to_dict()["navigator"] == NAVIGATOR_VERSION
+    assert data_key(Recipe())["navigator"] == NAVIGATOR_VERSION

@@ -22,6 +22,7 @@ from tqdm import tqdm
 from . import dataset
 from .episode import run_route
 from .expert import ExpertPolicy
+from .instructions import NAVIGATOR_VERSION
 from .noise import NoiseConfig
 from .spec import POLICY_HZ, SENSORS, SIM_HZ, WAYPOINT_DT, WAYPOINTS
 from .tracks import load_track, track_file
@@ -55,7 +56,8 @@ class CollectConfig:
         out = {"track": self.track, "seed": self.seed, "noise": self.noise, "agent": self.agent,
                "routes_sha256": routes_sha, "format_version": dataset.VERSION,
                "sim_hz": SIM_HZ, "policy_hz": POLICY_HZ, "waypoints": WAYPOINTS, "waypoint_dt": WAYPOINT_DT,
-               "rgb_shape": list(SENSORS.rgb_shape), "bev_shape": list(SENSORS.bev_shape)}
+               "rgb_shape": list(SENSORS.rgb_shape), "bev_shape": list(SENSORS.bev_shape),
+               "navigator": NAVIGATOR_VERSION}
         if self.routes != "track":  # hashed only when not the default: older collections keep theirs
             out["routes"] = self.routes
         return out

@@ -7,9 +7,9 @@ when it has one (dagger.py: the expert's answer while a learner drives), instruc
 executed action, pose). `run_track` runs a track's routes in file order.
 
 Per policy step t: the sensors are read, the navigator picks the instruction text for the route
-progress so far, the policy answers waypoints, the shared controller maps them to an action
-(optionally perturbed by collection noise), the env advances 0.1 s, and the monitor scores the
-new state.
+progress so far (and the ego's lane: a lane change is kept until it is done), the policy answers
+waypoints, the shared controller maps them to an action (optionally perturbed by collection noise), the
+env advances 0.1 s, and the monitor scores the new state.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def run_route(route: Route, policy, *, seed_offset: int = 0, record: bool = Fals
         step = 0
         while not monitor.done:
             rgb, bev, speed = world.sense()
-            shown = navigator.update(world.s, step, detect_notice(world))
+            shown = navigator.update(world.s, step, detect_notice(world), lateral=world.probe.lateral)
             obs = Observation(rgb=rgb, bev=bev, speed=speed, instruction=shown.text, step=step,
                               privileged=world if getattr(policy, "privileged", False) else None)
             waypoints = check_waypoints(policy.act(obs))

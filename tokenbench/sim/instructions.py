@@ -15,7 +15,17 @@ rounded to 10 m (10..500).
   towards a side with no lane, a turn away from any intersection, a roundabout exit outside a
   roundabout, a highway exit or merge where the route has none. A good agent ignores them;
 - notices (LangAuto-Notice) are appended to the current text for 20 steps when their event occurs
-  (`notices.py`), at most once per 50 steps.
+  (`notices.py`), at most once per 50 steps;
+- a lane change is kept until it is done (navigator version 2): on a freeway, while the route says
+  "follow the lane / road" but the ego's centre is more than half a lane (2 m) off the route's lane,
+  the navigator tells it to change lanes towards that lane (keeping the text of the lane change it
+  missed, if that was the last instruction), until the ego is back within 1 m of the lane centre.
+  Only where the road has a lane on the ego's side of the route lane (not on a ramp or an exit).
+  Why: the route's events fire with route progress, so an ego that had not finished a lane change
+  (the expert waiting for a gap, or a learner that missed it) was told "follow the lane" while the
+  only right answer was still the lane change; in DAgger data (a learner drives, the expert labels)
+  44 % of the "follow the lane" labels on highway routes went more than 2 m to the left
+  (scripts/text_label_agreement.py). A car's navigation system, too, repeats "keep left" until you do.
 The RNG is seeded from the episode's traffic seed, so an episode's texts are deterministic.
 """
 
@@ -30,6 +40,9 @@ import numpy as np
 
 BANK_FILE = Path(__file__).parent / "routes" / "instructions.toml"
 BANK_VERSION = 1
+# What the navigator shows, versioned: part of every collection's config and of the training data's hash,
+# so episodes (and weights) from another navigator are never mixed in. 2: lane changes kept until done.
+NAVIGATOR_VERSION = 2
 DISTANCES = tuple(range(10, 501, 10))
 MISLEADING_PROBABILITY = 0.2
 MISLEADING_STEPS = 20
@@ -37,6 +50,9 @@ NOTICE_STEPS = 20
 NOTICE_COOLDOWN_STEPS = 50
 PLACES = ("any", "freeway", "intersection", "roundabout")
 MANEUVERS = ("junction", "exit", "merge")
+LANE_KEEPING = ("follow_lane", "follow_road")
+OFF_LANE_M = 2.0  # the ego's centre is in another lane than the route's: half a 4-m lane
+BACK_IN_LANE_M = 1.0  # the lane change is done: within 1 m of the route lane's centre
 
 
 class InstructionBankError(ValueError):
@@ -124,6 +140,7 @@ class Shown:
     kind: str  # the navigation class shown (the misleading one while it is shown)
     misleading: bool
     notice: str | None
+    correction: bool = False  # a lane change back to the route's lane the route's events did not give
 
 
 class Navigator:
@@ -148,6 +165,7 @@ class Navigator:
         self._notice_kind: str | None = None
         self._notice_until = -1
         self._notice_ready = 0
+        self._correction: tuple[str, str] | None = None
 
     def _text(self, kind: str, s: float) -> str:
         c = self.bank[kind]
@@ -174,14 +192,35 @@ class Navigator:
             return at is None or s > at + 50.0
         return False
 
-    def update(self, s: float, step: int, notice_kind: str | None = None) -> Shown:
-        changed = False
+    def _lane_correction(self, s: float, lateral: float, previous: tuple[str, str] | None
+                         ) -> tuple[str, str] | None:
+        """The lane change that takes the ego back to the route's lane, if it needs one (see the module
+        docstring); `lateral` is the ego's right-positive offset from the route path."""
+        if self.plan.place != "freeway" or self._true is None or self._true[0] not in LANE_KEEPING:
+            return None
+        if abs(lateral) <= (BACK_IN_LANE_M if self._correction is not None else OFF_LANE_M):
+            return None
+        i = self.plan.path.index_at(s)
+        lanes_beside = self.plan.path.lanes_right[i] if lateral > 0 else self.plan.path.lanes_left[i]
+        if int(lanes_beside) == 0:
+            return None  # beside the route lane there is no lane: off the road, not in another lane
+        kind = "change_lane_left" if lateral > 0 else "change_lane_right"
+        if previous is not None and previous[0] == kind:
+            return previous  # the lane change the ego has not finished: keep its words
+        return kind, self._text(kind, s)
+
+    def update(self, s: float, step: int, notice_kind: str | None = None, lateral: float = 0.0) -> Shown:
+        """The text at route progress `s` (m) and policy step `step`; `notice_kind` is the notice event
+        detected now, if any; `lateral` the ego's offset from the route path (m, right-positive)."""
+        previous = self._correction or self._true  # what the ego was told to do so far
         while self._next < len(self.events) and s >= self.events[self._next].at_m:
             kind = self.events[self._next].kind
             self._true = (kind, self._text(kind, s))
             self._next += 1
-            changed = True
-        if changed:
+        self._correction = self._lane_correction(s, lateral, previous)
+        # a misleading command may replace any new instruction: a route event's or a lane correction's
+        # (an event hidden by a lane change kept is no change)
+        if (self._correction or self._true) != previous:
             roll = float(self.rng.uniform())
             if roll < self.p_mislead:
                 candidates = [k for k, c in self.bank.items()
@@ -198,7 +237,8 @@ class Navigator:
             self._notice_until = step + NOTICE_STEPS
             self._notice_ready = step + NOTICE_STEPS + NOTICE_COOLDOWN_STEPS
         misleading = step < self._mislead_until
-        kind, text = self._mislead if misleading else self._true
+        kind, text = self._mislead if misleading else (self._correction or self._true)
         notice = self._notice if step < self._notice_until else None
         return Shown(text=f"{text} {notice}" if notice else text, kind=kind, misleading=misleading,
-                     notice=self._notice_kind if notice else None)
+                     notice=self._notice_kind if notice else None,
+                     correction=self._correction is not None and not misleading)

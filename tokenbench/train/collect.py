@@ -13,7 +13,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from tokenbench.sim.collect import CollectConfig, collect
+from tokenbench.sim.collect import CollectConfig, collect, open_manifest
 from tokenbench.sim.collect_workers import collect_in_workers
 from tokenbench.sim.dataset import Episode, load_episodes, read_manifest
 
@@ -54,6 +54,8 @@ def ensure_data(data_dir: Path, recipe: Recipe, progress: bool = True, workers: 
     collections = recipe_collections(data_dir, recipe)
     if dirs and not all(data_dir / t in dirs for t in d.tracks):
         return dirs  # the user's own collection(s)
+    for out, config, _ in collections:
+        open_manifest(out, config)  # one collected under another config (e.g. navigator) is refused
     todo = [c for c in collections if len(read_manifest(c[0]).episodes) < c[2]]
     # Exactly the recipe's collections, in sorted order (as episode_dirs lists them): others in the same
     # folder, e.g. variants a recipe without them does not use, are not read.

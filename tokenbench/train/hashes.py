@@ -23,6 +23,7 @@ from tokenbench.model.llm import llm_identity
 from tokenbench.model.mllm import DrivingMLLM
 from tokenbench.profiles import Profile
 from tokenbench.sim.dataset import config_hash
+from tokenbench.sim.instructions import NAVIGATOR_VERSION
 
 from .recipe import Recipe
 
@@ -44,10 +45,12 @@ def encoder_hash(profile: Profile, recipe: Recipe) -> str:
 
 
 def data_key(recipe: Recipe) -> dict:
-    """The data recipe; `variants` only when there are any (checkpoints from before it keep their hashes)."""
+    """The data recipe; `variants` only when there are any (checkpoints from before it keep their hashes);
+    the navigator's version (what the episodes' instructions say; tokenbench.sim.instructions)."""
     out = dataclasses.asdict(recipe.data)
     if not out["variants"]:
         del out["variants"]
+    out["navigator"] = NAVIGATOR_VERSION
     return out
 
 
