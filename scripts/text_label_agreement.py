@@ -10,8 +10,10 @@ recorded pose, lies more than 2 m to the left or to the right of the ego (half a
 
 In the expert's episodes the text and the label agree: under "follow the lane" the label leaves the
 lane in a few per cent of the samples, and lane changes go the way the words say. In DAgger episodes
-the learner drives, the navigator moves on with route progress, and the expert labels the way back to
-the route lane, so a lane change the learner missed is still to be made under the next instruction.
+the learner drives and the expert labels the way back to the route lane; under navigator 1 (data
+collected before NAVIGATOR_VERSION 2) the navigator moved on with route progress, so a lane change the
+learner missed was still to be made under the next instruction ("follow the lane"). Navigator 2 keeps
+the lane change until it is done (tokenbench.sim.instructions), which this script measures too.
 A diagnostic (README, "Why the driving targets are missed"), not part of the pipeline.
 """
 
