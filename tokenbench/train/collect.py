@@ -46,7 +46,8 @@ def ensure_data(data_dir: Path, recipe: Recipe, progress: bool = True, workers: 
     """The collection directories under `data_dir`. An empty directory gets every recipe collection; one
     laid out by stage 0 (a sub-directory per recipe track) gets those it lacks or that are unfinished
     (e.g. the variants after the recipe gained them); any other directory is the user's own data and is
-    used as it is. Returns the recipe's collections only (sorted), or the user's. Collected in `workers`
+    used as it is; a stage-0 collection made under another config raises CollectionConfigError.
+    Returns the recipe's collections only (sorted), or the user's. Collected in `workers`
     processes, one episode per task, when workers > 1 (the same data, tokenbench.sim.collect_workers)."""
     data_dir = Path(data_dir)
     dirs = episode_dirs(data_dir)
@@ -54,9 +55,9 @@ def ensure_data(data_dir: Path, recipe: Recipe, progress: bool = True, workers: 
     collections = recipe_collections(data_dir, recipe)
     if dirs and not all(data_dir / t in dirs for t in d.tracks):
         return dirs  # the user's own collection(s)
-    for out, config, _ in collections:
-        open_manifest(out, config)  # one collected under another config (e.g. navigator) is refused
-    todo = [c for c in collections if len(read_manifest(c[0]).episodes) < c[2]]
+    # a collection made under another config (e.g. another navigator) is refused, even a finished one
+    manifests = {out: open_manifest(out, config) for out, config, _ in collections}
+    todo = [c for c in collections if len(manifests[c[0]].episodes) < c[2]]
     # Exactly the recipe's collections, in sorted order (as episode_dirs lists them): others in the same
     # folder, e.g. variants a recipe without them does not use, are not read.
     wanted = sorted(c[0] for c in collections)
