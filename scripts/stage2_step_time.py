@@ -1,0 +1,80 @@
+"""Time one stage-2 training step of the all-token model for the base and the large proxy LLM.
+
+Why: stage 2's fits are most of `tokenbench train`'s time, and the large proxy LLM (`--llm-size large`,
+the stand-in for the paper's larger scale) is offered but not trained for the default profile; this
+measures what a step costs on this machine. A step is what stage 2 runs per batch
+(tokenbench/train/objective.py: forward over all T*N visual tokens + the instruction, l1 waypoint loss,
+backward through LLM, projector and head), here on random encoder features and an instruction of 20
+real tokens padded to the profile's text length, as stage 2's batches are (the shapes, not the values,
+set the time). Prints the median over `--repeats` timed steps after one warm-up, and the time of the
+stage-2 fits the profile's recipe implies (behaviour cloning + every DAgger round; not the collections
+nor stages 0, 1, 3).
+
+    python scripts/stage2_step_time.py [--profile default] [--threads 2] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from tokenbench.model.build import build_mllm
+from tokenbench.model.encoder import FrameTokens
+from tokenbench.profiles import get_profile
+from tokenbench.train.recipe import Recipe
+
+
+def step_seconds(profile: str, llm_size: str, batch: int, repeats: int) -> float:
+    """Median wall seconds of one forward + backward over a batch of all-token samples."""
+    torch.manual_seed(0)
+    model = build_mllm(profile, "all", llm_size=llm_size)
+    for p in model.llm.parameters():
+        p.requires_grad_(True)
+    model.train()
+    prof = model.profile
+    tokens = prof.total_tokens
+    frames = FrameTokens(
+        torch.randn(batch, tokens, prof.dim),
+        torch.rand(batch, tokens),
+        torch.randn(batch, tokens, model.encoder.key_dim),
+    )
+    ids = torch.randint(3, model.tokenizer.vocab_size, (batch, prof.text_tokens))
+    mask = torch.zeros(batch, prof.text_tokens, dtype=torch.bool)
+    mask[:, :20] = True
+    times = []
+    for i in range(repeats + 1):
+        start = time.perf_counter()
+        wp = model.forward_tokens(frames, ids, mask, generator=torch.Generator().manual_seed(i))
+        wp.abs().mean().backward()
+        model.zero_grad(set_to_none=True)
+        if i:  # the first step is the warm-up
+            times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--profile", default="default")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    recipe = Recipe.for_profile(get_profile(args.profile))
+    steps = recipe.all_token.steps + recipe.dagger.rounds * recipe.dagger.optim.steps
+    batch = recipe.all_token.batch
+    print(f"profile {args.profile}: stage-2 steps {steps} (batch {batch}), {args.threads} threads")
+    base = None
+    for size in ("base", "large"):
+        sec = step_seconds(args.profile, size, batch, args.repeats)
+        base = base or sec
+        print(
+            f"{size:5s} proxy LLM: {sec:.3f} s per step ({sec / base:.2f}x base); "
+            f"stage-2 fits {steps * sec / 60:.0f} min"
+        )
+
+
+if __name__ == "__main__":
+    main()
