@@ -183,6 +183,32 @@ def test_hf_checkpoint_is_frozen_from_the_start(trained, tmp_path, tiny_hf_llm):
             torch.testing.assert_close(value, before[name])
 
 
+def test_large_proxy_llm_trains_beside_the_base_one(trained, tmp_path):
+    """`--llm-size large`: the profile's larger proxy LLM, its checkpoints under proxy-large/, never mixed
+    with the base LLM's."""
+    data, _ = trained
+    w = ensure_trained(
+        P, ["all", "random"], "finetune", data_dir=data, weights_dir=tmp_path / "w", progress=False,
+        llm_size="large",
+    )
+    model = build_mllm(P, "random", weights=w, llm_size="large")
+    assert model.llm_tag == "proxy-large"
+    assert all_token_path(w, "proxy-large").is_file()
+    assert adapt_path(w, "proxy-large", "random", P.budget).is_file()
+    assert not all_token_path(w, "proxy").exists()
+    cfg = model.llm.config
+    assert (cfg.hidden_size, cfg.num_hidden_layers) == (P.llm_large.hidden, P.llm_large.layers)
+    assert (P.llm_large.hidden, P.llm_large.layers) != (P.llm.hidden, P.llm.layers)
+    stored = load_file(str(all_token_path(w, "proxy-large")))
+    for name, value in model.llm.state_dict().items():  # the trained LLM is the one loaded
+        torch.testing.assert_close(value, stored[f"llm.{name}"].to(value.dtype))
+    with torch.no_grad():
+        wp = model.stream_step(**model.example_inputs(), generator=torch.Generator().manual_seed(0))
+    assert tuple(wp.shape) == (1, 10, 2)
+    with pytest.raises(CheckpointError):
+        build_mllm(P, "random", weights=w)  # the base LLM's checkpoints are not there
+
+
 def test_shipped_float16_copies_load_with_the_same_hash(trained, tmp_path):
     from tokenbench.train.ship import ship
 
