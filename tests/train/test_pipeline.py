@@ -710,3 +710,27 @@ def test_the_round2_pilot_trains_what_two_dagger_rounds_train(trained, tmp_path,
     assert pilot.keys() == pipeline.keys()
     for k in pilot:
         torch.testing.assert_close(pilot[k], pipeline[k], rtol=0, atol=0, msg=k)
+
+
+def test_stage2_step_time_script_times_both_proxy_sizes(monkeypatch, capsys):
+    """scripts/stage2_step_time.py on the smoke profile: one timed step per LLM size, the recipe's steps."""
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "scripts" / "stage2_step_time.py"
+    spec = importlib.util.spec_from_file_location("stage2_step_time", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    argv = ["stage2_step_time.py", "--profile", "smoke", "--repeats", "1", "--threads", "1"]
+    monkeypatch.setattr("sys.argv", argv)
+    threads = torch.get_num_threads()
+    try:
+        module.main()
+    finally:
+        torch.set_num_threads(threads)  # the script sets the process's threads
+    lines = capsys.readouterr().out.strip().splitlines()
+    recipe = Recipe.for_profile(P)
+    steps = recipe.all_token.steps + recipe.dagger.rounds * recipe.dagger.optim.steps
+    assert lines[0].startswith(f"profile smoke: stage-2 steps {steps} ")
+    assert lines[1].startswith("base  proxy LLM: ") and "(1.00x base)" in lines[1]
+    assert lines[2].startswith("large proxy LLM: ")
