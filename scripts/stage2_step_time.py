@@ -10,7 +10,9 @@ set the time). Prints the median over `--repeats` timed steps after one warm-up,
 stage-2 fits the profile's recipe implies (behaviour cloning + every DAgger round; not the collections
 nor stages 0, 1, 3).
 
-    python scripts/stage2_step_time.py [--profile default] [--threads 2] [--repeats 5]
+    python scripts/stage2_step_time.py [--profile default] [--threads 2] [--repeats 5] [--ops]
+
+`--ops` also prints torch.profiler's table of one base-LLM step (self CPU time by operator).
 """
 
 from __future__ import annotations
@@ -27,8 +29,9 @@ from tokenbench.profiles import get_profile
 from tokenbench.train.recipe import Recipe
 
 
-def step_seconds(profile: str, llm_size: str, batch: int, repeats: int) -> float:
-    """Median wall seconds of one forward + backward over a batch of all-token samples."""
+def step_seconds(profile: str, llm_size: str, batch: int, repeats: int, ops: bool = False) -> float:
+    """Median wall seconds of one forward + backward over a batch of all-token samples (`ops`: print
+    torch.profiler's operator table of one more step)."""
     torch.manual_seed(0)
     model = build_mllm(profile, "all", llm_size=llm_size)
     for p in model.llm.parameters():
@@ -52,6 +55,11 @@ def step_seconds(profile: str, llm_size: str, batch: int, repeats: int) -> float
         model.zero_grad(set_to_none=True)
         if i:  # the first step is the warm-up
             times.append(time.perf_counter() - start)
+    if ops:
+        with torch.profiler.profile() as profiler:
+            wp = model.forward_tokens(frames, ids, mask, generator=torch.Generator().manual_seed(0))
+            wp.abs().mean().backward()
+        print(profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
     return statistics.median(times)
 
 
@@ -60,6 +68,7 @@ def main() -> None:
     ap.add_argument("--profile", default="default")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--ops", action="store_true", help="print the operator table of a base-LLM step")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     recipe = Recipe.for_profile(get_profile(args.profile))
@@ -68,7 +77,7 @@ def main() -> None:
     print(f"profile {args.profile}: stage-2 steps {steps} (batch {batch}), {args.threads} threads")
     base = None
     for size in ("base", "large"):
-        sec = step_seconds(args.profile, size, batch, args.repeats)
+        sec = step_seconds(args.profile, size, batch, args.repeats, ops=args.ops and size == "base")
         base = base or sec
         print(
             f"{size:5s} proxy LLM: {sec:.3f} s per step ({sec / base:.2f}x base); "
