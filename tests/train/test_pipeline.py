@@ -721,14 +721,16 @@ def test_stage2_step_time_script_times_both_proxy_sizes(monkeypatch, capsys):
     spec = importlib.util.spec_from_file_location("stage2_step_time", script)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    argv = ["stage2_step_time.py", "--profile", "smoke", "--repeats", "1", "--threads", "1"]
+    argv = ["stage2_step_time.py", "--profile", "smoke", "--repeats", "1", "--threads", "1", "--ops"]
     monkeypatch.setattr("sys.argv", argv)
     threads = torch.get_num_threads()
     try:
         module.main()
     finally:
         torch.set_num_threads(threads)  # the script sets the process's threads
-    lines = capsys.readouterr().out.strip().splitlines()
+    out = capsys.readouterr().out
+    assert "aten::mm" in out  # --ops: the operator table of the base step
+    lines = [line for line in out.strip().splitlines() if "proxy LLM" in line or line.startswith("profile")]
     recipe = Recipe.for_profile(P)
     steps = recipe.all_token.steps + recipe.dagger.rounds * recipe.dagger.optim.steps
     assert lines[0].startswith(f"profile smoke: stage-2 steps {steps} ")
