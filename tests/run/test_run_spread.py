@@ -1,0 +1,67 @@
+"""scripts/run_spread.py: the per-route decomposition of a cell's run-to-run spread."""
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "run_spread.py"
+
+
+@pytest.fixture(scope="module")
+def run_spread():
+    spec = importlib.util.spec_from_file_location("run_spread", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def write_cells(
+    path: Path, ds: dict[str, list[float]], reducer: str = "random", error_run: int | None = None
+):
+    """cells.jsonl with one cell per run; ds[route][run] is that route's DS."""
+    runs = len(next(iter(ds.values())))
+    with path.open("w") as fh:
+        for run in range(runs):
+            routes = [
+                {
+                    "route_id": r,
+                    "track": "tiny",
+                    "ds": v[run],
+                    "termination": "collision" if v[run] < 50 else "route_completed",
+                }
+                for r, v in ds.items()
+            ]
+            cell = {
+                "cell_id": f"{reducer}@120/tiny/run{run}",
+                "reducer": reducer,
+                "budget": 120,
+                "error": "boom" if run == error_run else "",
+                "route_results": routes,
+            }
+            fh.write(json.dumps(cell) + "\n")
+
+
+def test_spread_matches_the_formula(run_spread, tmp_path):
+    ds = {"t01": [100.0, 40.0, 100.0], "t02": [60.0, 60.0, 60.0], "t03": [20.0, 80.0, 50.0]}
+    write_cells(tmp_path / "cells.jsonl", ds)
+    row = run_spread.spread(run_spread.route_table(tmp_path / "cells.jsonl")).iloc[0]
+    means = [sum(v[r] for v in ds.values()) / 3 for r in range(3)]
+    mu = sum(means) / 3
+    assert row["std_measured"] == pytest.approx(math.sqrt(sum((m - mu) ** 2 for m in means) / 2))
+    var = [sum((x - sum(v) / 3) ** 2 for x in v) / 2 for v in ds.values()]
+    assert row["std_predicted"] == pytest.approx(math.sqrt(sum(var)) / 3)
+    assert row["route_std_mean"] == pytest.approx(sum(math.sqrt(x) for x in var) / 3)
+    assert row["routes_ending_differently"] == 2  # t01 and t03 change termination, t02 does not
+    assert row["routes_for_target"] == math.ceil(3 * (row["std_predicted"] / 3.0) ** 2)
+    assert (row["runs"], row["routes"]) == (3, 3)
+
+
+def test_failed_cells_are_left_out_and_an_empty_log_is_an_error(run_spread, tmp_path):
+    write_cells(tmp_path / "cells.jsonl", {"t01": [10.0, 20.0, 30.0]}, error_run=2)
+    assert run_spread.spread(run_spread.route_table(tmp_path / "cells.jsonl")).iloc[0]["runs"] == 2
+    (tmp_path / "empty.jsonl").write_text("")
+    with pytest.raises(ValueError, match="no finished cell"):
+        run_spread.route_table(tmp_path / "empty.jsonl")
