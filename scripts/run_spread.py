@@ -13,28 +13,28 @@ std to reach `--target` at the same per-route spread (R * (predicted / target)^2
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
 import pandas as pd
 
+from tokenbench.run.results import JsonlLog, latest_by_key
+
 
 def route_table(cells_jsonl: Path) -> pd.DataFrame:
-    """One row per (reducer, budget, track, run, route) of the finished cells: ds, termination."""
+    """One row per (reducer, budget, track, run, route) of the cells whose latest record is ok: ds,
+    termination."""
     rows = []
-    for line in Path(cells_jsonl).read_text().splitlines():
-        cell = json.loads(line)
-        if cell.get("error"):
+    for cell in latest_by_key(JsonlLog(cells_jsonl).read(), "cell_id").values():
+        if cell.get("status") != "ok":
             continue
-        run = int(str(cell["cell_id"]).rsplit("run", 1)[1])
         for r in cell["route_results"]:
             rows.append(
                 {
                     "reducer": cell["reducer"],
                     "budget": int(cell["budget"]),
                     "track": r["track"],
-                    "run": run,
+                    "run": int(cell["run"]),
                     "route": r["route_id"],
                     "ds": float(r["ds"]),
                     "termination": r["termination"],

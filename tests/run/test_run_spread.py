@@ -38,7 +38,8 @@ def write_cells(
                 "cell_id": f"{reducer}@120/tiny/run{run}",
                 "reducer": reducer,
                 "budget": 120,
-                "error": "boom" if run == error_run else "",
+                "run": run,
+                "status": "failed" if run == error_run else "ok",
                 "route_results": routes,
             }
             fh.write(json.dumps(cell) + "\n")
@@ -62,6 +63,13 @@ def test_spread_matches_the_formula(run_spread, tmp_path):
 def test_failed_cells_are_left_out_and_an_empty_log_is_an_error(run_spread, tmp_path):
     write_cells(tmp_path / "cells.jsonl", {"t01": [10.0, 20.0, 30.0]}, error_run=2)
     assert run_spread.spread(run_spread.route_table(tmp_path / "cells.jsonl")).iloc[0]["runs"] == 2
+    # the failed cell retried: its latest record counts, once
+    lines = (tmp_path / "cells.jsonl").read_text().splitlines()
+    retried = json.loads(lines[2]) | {"status": "ok"}
+    with (tmp_path / "cells.jsonl").open("a") as fh:
+        fh.write(json.dumps(retried) + "\n")
+    routes = run_spread.route_table(tmp_path / "cells.jsonl")
+    assert len(routes) == 3 and run_spread.spread(routes).iloc[0]["runs"] == 3
     (tmp_path / "empty.jsonl").write_text("")
     with pytest.raises(ValueError, match="no finished cell"):
         run_spread.route_table(tmp_path / "empty.jsonl")
