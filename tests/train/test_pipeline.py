@@ -736,3 +736,49 @@ def test_stage2_step_time_script_times_both_proxy_sizes(monkeypatch, capsys):
     assert lines[0].startswith(f"profile smoke: stage-2 steps {steps} ")
     assert lines[1].startswith("base  proxy LLM: ") and "(1.00x base)" in lines[1]
     assert lines[2].startswith("large proxy LLM: ")
+
+
+def _script(name: str):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_speed_probe_reads_the_slope_over_the_shift_applied():
+    """probe_speed_reliance.summarise: groups by the expert's plan against v, slope = d(plan)/d(input)."""
+    module = _script("probe_speed_reliance")
+    v = torch.tensor([10.0, 10.0, 1.0])
+    r = {"v": v, "expert": torch.tensor([6.0, 10.5, 4.0]), "model": torch.tensor([9.0, 10.0, 1.0]),
+         # the plan moves by half the input shift; the third sample's minus pass is clamped at speed 0
+         "plus": torch.tensor([11.5, 11.5, 2.5]), "minus": torch.tensor([8.5, 8.5, 0.5])}
+    rows = {name: (n, vals) for name, n, vals in module.summarise(r, delta=3.0, margin=2.0)}
+    assert rows["slowing"][0] == 1 and rows["steady"][0] == 1 and rows["speeding up"][0] == 1
+    assert rows["slowing"][1] == pytest.approx([10.0, 6.0, 9.0, 0.5])
+    assert rows["speeding up"][1][3] == pytest.approx(2.0 / 4.0)  # 3 up, 1 down (clamped): applied 4
+    assert rows["all"][0] == 3
+    wp = torch.zeros(1, 10, 2)
+    wp[0, -1, 0] = 25.0
+    assert float(module.planned_speed(wp)[0]) == pytest.approx(10.0)  # 25 m in 10 x 0.25 s
+
+
+def test_speed_probe_script_runs_on_the_smoke_model(trained, monkeypatch, capsys):
+    data, weights = trained
+    module = _script("probe_speed_reliance")
+    argv = ["probe_speed_reliance.py", "--profile", "smoke", "--weights", str(weights), "--data", str(data),
+            "--split", "heldout", "--threads", "1"]
+    monkeypatch.setattr("sys.argv", argv)
+    threads = torch.get_num_threads()
+    try:
+        module.main()
+    finally:
+        torch.set_num_threads(threads)
+    out = capsys.readouterr().out
+    row = out.strip().splitlines()[-1]  # the last group: every sample
+    name, samples, v, expert, model, slope = row.split()
+    assert name == "all"
+    assert int(samples) > 0 and float(v) > 0 and abs(float(slope)) < 10
