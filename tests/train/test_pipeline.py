@@ -782,3 +782,36 @@ def test_speed_probe_script_runs_on_the_smoke_model(trained, monkeypatch, capsys
     name, samples, v, expert, model, slope = row.split()
     assert name == "all"
     assert int(samples) > 0 and float(v) > 0 and abs(float(slope)) < 10
+
+
+def test_next_dagger_round_pilot_trains_the_pipelines_next_round(trained, tmp_path):
+    """scripts/pilot_next_dagger_round.py on the smoke model (one round): round 2 through the pipeline,
+    round 1 moved to its file, the source weights untouched; then its model drives."""
+    import shutil
+
+    from tokenbench.train.checkpoints import dagger_round_path, read_meta
+    from tokenbench.train.pipeline import Trainer, torch_threads
+
+    data, weights = trained
+    module = _script("pilot_next_dagger_round")
+    copy, out = tmp_path / "data", tmp_path / "pilot"
+    shutil.copytree(data, copy)
+    before = {p: p.stat().st_mtime_ns for p in weights.rglob("*") if p.is_file()}
+    argv = ["--profile", "smoke", "--data", str(copy), "--out", str(out)]
+    with torch_threads(torch.get_num_threads()):
+        assert module.main(["train", "--weights", str(weights), "--workers", "1", *argv]) == 0
+    assert {p: p.stat().st_mtime_ns for p in weights.rglob("*") if p.is_file()} == before
+    round1 = dagger_round_path(out, "proxy", 1)
+    assert round1.read_bytes() == all_token_path(weights, "proxy").read_bytes()
+    two = module.next_round_profile(P)
+    assert Recipe.for_profile(two).dagger.rounds == Recipe.for_profile(P).dagger.rounds + 1
+    trainer = Trainer(two, out, copy, None, "base", progress=False)
+    path, chash = trainer.all_token_ckpt()
+    assert read_meta(path)["config_hash"] == chash  # the pipeline's own round-2 checkpoint
+    record = tmp_path / "drive.json"
+    with torch_threads(torch.get_num_threads()):
+        assert module.main(["drive", *argv, "--track", "tiny", "--runs", "1", "--routes", "t01",
+                            "--json", str(record)]) == 0
+    assert json.loads(record.read_text())["complete"]
+    with pytest.raises(SystemExit, match="must differ"):
+        module.main(["train", "--weights", str(out), *argv])
