@@ -62,3 +62,36 @@ def test_non_privileged_policies_never_see_the_simulator():
 
     run_route(ROUTES["t12"], Spy())
     assert seen and all(p is None for p in seen)
+
+
+def test_sensor_view_is_the_bev_field_or_the_rgb_field():
+    from tokenbench.sim.expert import in_sensor_view
+
+    origin = np.zeros(2)
+    assert in_sensor_view(np.array([47.0, 0.0]), origin, 0.0)  # BEV: 48 m ahead
+    assert not in_sensor_view(np.array([49.0, 0.0]), origin, 0.0)
+    assert in_sensor_view(np.array([-20.0, 0.0]), origin, 0.0)  # behind: the RGB's 32 m, not the BEV's 15
+    assert not in_sensor_view(np.array([-33.0, 0.0]), origin, 0.0)
+    assert in_sensor_view(np.array([40.0, 20.0]), origin, 0.0) and not in_sensor_view(
+        np.array([40.0, 33.0]), origin, 0.0)  # 33 m to the side, 40 ahead: outside both
+    # the BEV turns with the ego (heading pi/2: "ahead" is world +y), the RGB does not
+    assert in_sensor_view(np.array([0.0, 45.0]), origin, np.pi / 2)
+    assert not in_sensor_view(np.array([45.0, 0.0]), origin, np.pi / 2)
+
+
+def test_the_visible_expert_perceives_a_subset_and_still_drives():
+    from tokenbench.sim.expert import ExpertConfig, in_sensor_view
+
+    world = World(next(r for r in load_track("long") if r.id == "l04"))  # cars 64 and 67 m away at the start
+    try:
+        full = ExpertPolicy()._nearby(world)
+        seen = ExpertPolicy(ExpertConfig(sensor_view=True))._nearby(world)
+        ego = world.ego
+        assert {id(o) for o in seen} <= {id(o) for o in full}
+        hidden = [o for o in full if all(o is not s for s in seen)]
+        assert hidden and not any(in_sensor_view(o.position, ego.position, ego.heading) for o in hidden)
+    finally:
+        world.close()
+    policy = make_policy("expert-visible")
+    assert policy.name == "expert-visible" and policy.config.sensor_view
+    assert run_route(ROUTES["t12"], policy).termination == "route_completed"

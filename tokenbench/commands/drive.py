@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..errors import UsageError
 
-BASELINES = ("expert", "straight", "brake")
+BASELINES = ("expert", "straight", "brake", "expert-visible")
 
 
 def register(subparsers) -> None:
@@ -17,7 +17,8 @@ def register(subparsers) -> None:
         description="Run an agent closed-loop on a track's routes and print driving score (DS), route "
                     "completion (RC) and infraction score (IS) per route and their means.")
     p.add_argument("--agent", default=None, choices=[*BASELINES, "model"],
-                   help="expert, straight, brake, or model (default: model if --reducer is given)")
+                   help="expert, straight, brake, expert-visible (the expert seeing only the model's sensor "
+                        "field), or model (default: model if --reducer is given)")
     p.add_argument("--track", required=True, help="tiny, short or long")
     p.add_argument("--seed", type=int, default=0, help="seed offset of the first run (0 = the track's seeds)")
     p.add_argument("--routes", default=None, help="comma-separated route ids (default: all)")

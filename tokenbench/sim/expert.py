@@ -42,7 +42,7 @@ import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
 from .predict import predict_positions
-from .spec import WAYPOINT_DT, WAYPOINTS
+from .spec import SENSORS, WAYPOINT_DT, WAYPOINTS
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,10 @@ class ExpertConfig:
     change_look_s: float = 3.0  # ... or one that closes that gap within this time
     first_margin_s: float = 0.5
     integration_dt: float = 0.05
+    # True: perceive only what the model's sensors show (a vehicle whose centre lies in the BEV's
+    # ego-aligned field or the RGB's world-aligned one) instead of everything within range_m; the
+    # right-of-way flags of NPCs stay privileged. For the "expert-visible" diagnostic row.
+    sensor_view: bool = False
 
 
 def to_ego_frame(points: np.ndarray, position: np.ndarray, heading: float) -> np.ndarray:
@@ -74,6 +78,20 @@ def to_ego_frame(points: np.ndarray, position: np.ndarray, heading: float) -> np
     d = points - position[None, :]
     c, s = np.cos(heading), np.sin(heading)
     return np.stack([d[:, 0] * c + d[:, 1] * s, d[:, 0] * s - d[:, 1] * c], axis=1)
+
+
+def in_sensor_view(point: np.ndarray, position: np.ndarray, heading: float) -> bool:
+    """Whether a world point lies in the BEV raster's ego-aligned field or the RGB render's
+    world-aligned one (tokenbench.sim.spec.SENSORS): what a non-privileged policy can see."""
+    s = SENSORS
+    x, y = to_ego_frame(np.asarray(point, dtype=np.float64)[None, :], position, heading)[0]
+    m = s.bev_metres_per_pixel
+    ahead, behind = s.bev_ego_row * m, (s.bev_shape[1] - 1 - s.bev_ego_row) * m
+    left, right = s.bev_ego_col * m, (s.bev_shape[2] - 1 - s.bev_ego_col) * m
+    in_bev = -behind <= x <= ahead and -right <= y <= left
+    half = s.rgb_shape[0] * s.rgb_metres_per_pixel / 2
+    d = np.abs(np.asarray(point, dtype=np.float64) - np.asarray(position, dtype=np.float64))
+    return bool(in_bev or (d <= half).all())
 
 
 def _angle(a: float, b: float) -> float:
@@ -113,8 +131,11 @@ class ExpertPolicy:
         for o in list(world.env.road.vehicles) + list(world.env.road.objects):
             if o is ego:
                 continue
-            if np.linalg.norm(o.position - ego.position) <= self.config.range_m:
-                out.append(o)
+            if np.linalg.norm(o.position - ego.position) > self.config.range_m:
+                continue
+            if self.config.sensor_view and not in_sensor_view(o.position, ego.position, ego.heading):
+                continue
+            out.append(o)
         return out
 
     def _leaders(self, world, others: list) -> tuple[list[tuple[float, float]], set[int]]:

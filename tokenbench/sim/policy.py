@@ -80,10 +80,17 @@ class BrakePolicy:
 
 
 def make_policy(name: str):
-    """A baseline or the expert by name ('expert', 'straight', 'brake')."""
-    from .expert import ExpertPolicy
+    """A baseline or the expert by name ('expert', 'straight', 'brake'; 'expert-visible': the expert
+    perceiving only what the model's sensors show, a diagnostic of how much its privileged view adds)."""
+    from .expert import ExpertConfig, ExpertPolicy
 
-    policies = {"expert": ExpertPolicy, "straight": StraightPolicy, "brake": BrakePolicy}
+    def visible_expert() -> ExpertPolicy:
+        policy = ExpertPolicy(ExpertConfig(sensor_view=True))
+        policy.name = "expert-visible"
+        return policy
+
+    policies = {"expert": ExpertPolicy, "straight": StraightPolicy, "brake": BrakePolicy,
+                "expert-visible": visible_expert}
     if name not in policies:
         raise ValueError(f"unknown policy {name!r} (choose from {', '.join(policies)})")
     return policies[name]()
