@@ -1,6 +1,8 @@
 """Shared test set-up: headless rendering and one CPU thread (this is a shared 2-core VM)."""
 
+import importlib.util
 import os
+from pathlib import Path
 
 os.environ["SDL_VIDEODRIVER"] = "offscreen"  # `dummy` gives black frames in highway-env
 
@@ -33,3 +35,20 @@ def save_tiny_hf_llm(path, kind: str = "llama", *, layers: int = 2, vocab: int =
 def tiny_hf_llm():
     """`save_tiny_hf_llm` as a fixture: tiny_hf_llm(path, kind, layers=..., vocab=..., seed=...)."""
     return save_tiny_hf_llm
+
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+def import_script(name: str):
+    """scripts/<name>.py as a fresh module, loaded from its file (the scripts are no package)."""
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="session")
+def load_script():
+    """`import_script` as a fixture: load_script("run_spread") -> the module scripts/run_spread.py."""
+    return import_script

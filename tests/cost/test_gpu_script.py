@@ -2,22 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "gpu_paper_scale.py"
 
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("gpu_paper_scale", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_dry_run_writes_every_table_one_measurement(tmp_path: Path, capsys) -> None:
-    script = load_script()
+def test_dry_run_writes_every_table_one_measurement(tmp_path: Path, capsys, load_script) -> None:
+    script = load_script("gpu_paper_scale")
     out = tmp_path / "gpu.json"
     assert script.main(["--dry-run", "--out", str(out)]) == 0
     data = json.loads(out.read_text())

@@ -1,21 +1,15 @@
 """scripts/run_spread.py: the per-route decomposition of a cell's run-to-run spread."""
 
-import importlib.util
 import json
 import math
 from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "run_spread.py"
-
 
 @pytest.fixture(scope="module")
-def run_spread():
-    spec = importlib.util.spec_from_file_location("run_spread", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def run_spread(load_script):
+    return load_script("run_spread")
 
 
 def write_cells(

@@ -1,20 +1,14 @@
 """scripts/split_control_table.py: the split-control records and the model's cells as one table."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "split_control_table.py"
-
 
 @pytest.fixture(scope="module")
-def module():
-    spec = importlib.util.spec_from_file_location("split_control_table", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def module(load_script):
+    return load_script("split_control_table")
 
 
 def record(path: Path, results: dict[str, tuple[float, str]], complete: bool = True) -> None:

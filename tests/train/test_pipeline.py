@@ -499,17 +499,11 @@ def test_stale_copies_of_shipped_weights_are_replaced_and_trained_ones_kept(pack
     build_mllm(P, "random", 10, weights=root)
 
 
-def test_maneuver_variants_pilot_script_runs_on_the_smoke_model(trained, tmp_path, monkeypatch):
+def test_maneuver_variants_pilot_script_runs_on_the_smoke_model(trained, load_script, tmp_path, monkeypatch):
     """scripts/pilot_maneuver_variants.py end to end on the smoke weights: one variant episode, one route."""
-    import importlib.util
-    from pathlib import Path
-
     monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
     data, weights = trained
-    script = Path(__file__).resolve().parents[2] / "scripts" / "pilot_maneuver_variants.py"
-    spec = importlib.util.spec_from_file_location("pilot_maneuver_variants", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("pilot_maneuver_variants")
     before = {p.name: p.stat().st_mtime_ns for p in weights.rglob("*.safetensors")}
     out = tmp_path / "pilot"
     argv = ["--profile", "smoke", "--weights", str(weights), "--data", str(data), "--variants", "2",
@@ -712,15 +706,9 @@ def test_the_round2_pilot_trains_what_two_dagger_rounds_train(trained, tmp_path,
         torch.testing.assert_close(pilot[k], pipeline[k], rtol=0, atol=0, msg=k)
 
 
-def test_stage2_step_time_script_times_both_proxy_sizes(monkeypatch, capsys):
+def test_stage2_step_time_script_times_both_proxy_sizes(load_script, monkeypatch, capsys):
     """scripts/stage2_step_time.py on the smoke profile: one timed step per LLM size, the recipe's steps."""
-    import importlib.util
-    from pathlib import Path
-
-    script = Path(__file__).resolve().parents[2] / "scripts" / "stage2_step_time.py"
-    spec = importlib.util.spec_from_file_location("stage2_step_time", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_script("stage2_step_time")
     argv = ["stage2_step_time.py", "--profile", "smoke", "--repeats", "1", "--threads", "1", "--ops"]
     monkeypatch.setattr("sys.argv", argv)
     threads = torch.get_num_threads()
@@ -738,20 +726,9 @@ def test_stage2_step_time_script_times_both_proxy_sizes(monkeypatch, capsys):
     assert lines[2].startswith("large proxy LLM: ")
 
 
-def _script(name: str):
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[2] / "scripts" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_speed_probe_reads_the_slope_over_the_shift_applied():
+def test_speed_probe_reads_the_slope_over_the_shift_applied(load_script):
     """probe_speed_reliance.summarise: groups by the expert's plan against v, slope = d(plan)/d(input)."""
-    module = _script("probe_speed_reliance")
+    module = load_script("probe_speed_reliance")
     v = torch.tensor([10.0, 10.0, 1.0])
     r = {"v": v, "expert": torch.tensor([6.0, 10.5, 4.0]), "model": torch.tensor([9.0, 10.0, 1.0]),
          # the plan moves by half the input shift; the third sample's minus pass is clamped at speed 0
@@ -766,9 +743,9 @@ def test_speed_probe_reads_the_slope_over_the_shift_applied():
     assert float(module.planned_speed(wp)[0]) == pytest.approx(10.0)  # 25 m in 10 x 0.25 s
 
 
-def test_speed_probe_script_runs_on_the_smoke_model(trained, monkeypatch, capsys):
+def test_speed_probe_script_runs_on_the_smoke_model(trained, load_script, monkeypatch, capsys):
     data, weights = trained
-    module = _script("probe_speed_reliance")
+    module = load_script("probe_speed_reliance")
     argv = ["probe_speed_reliance.py", "--profile", "smoke", "--weights", str(weights), "--data", str(data),
             "--split", "heldout", "--threads", "1"]
     monkeypatch.setattr("sys.argv", argv)
@@ -784,7 +761,7 @@ def test_speed_probe_script_runs_on_the_smoke_model(trained, monkeypatch, capsys
     assert int(samples) > 0 and float(v) > 0 and abs(float(slope)) < 10
 
 
-def test_next_dagger_round_pilot_trains_the_pipelines_next_round(trained, tmp_path):
+def test_next_dagger_round_pilot_trains_the_pipelines_next_round(trained, load_script, tmp_path):
     """scripts/pilot_next_dagger_round.py on the smoke model (one round): round 2 through the pipeline,
     round 1 moved to its file, the source weights untouched; then its model drives."""
     import shutil
@@ -793,7 +770,7 @@ def test_next_dagger_round_pilot_trains_the_pipelines_next_round(trained, tmp_pa
     from tokenbench.train.pipeline import Trainer, torch_threads
 
     data, weights = trained
-    module = _script("pilot_next_dagger_round")
+    module = load_script("pilot_next_dagger_round")
     copy, out = tmp_path / "data", tmp_path / "pilot"
     shutil.copytree(data, copy)
     before = {p: p.stat().st_mtime_ns for p in weights.rglob("*") if p.is_file()}
