@@ -50,8 +50,11 @@ class FakeEvaluator:
 
     def drive(self, cell: Any) -> list[dict[str, Any]]:
         cid = cell.cell_id
+        logged_before = 0  # cells in the log before this one: decides HANG_AFTER without a race
         if os.environ.get("TOKENBENCH_FAKE_LOG"):
-            with open(os.environ["TOKENBENCH_FAKE_LOG"], "a") as fh:
+            log_path = Path(os.environ["TOKENBENCH_FAKE_LOG"])
+            logged_before = len(log_path.read_text().split()) if log_path.exists() else 0
+            with open(log_path, "a") as fh:
                 fh.write(cid + "\n")
         crash_dir = os.environ.get("TOKENBENCH_FAKE_CRASH_DIR")
         if crash_dir and cid in os.environ.get("TOKENBENCH_FAKE_CRASH_CELLS", "").split(","):
@@ -65,9 +68,10 @@ class FakeEvaluator:
             (Path(os.environ["TOKENBENCH_FAKE_PIDS"]) / str(os.getpid())).write_text(cid + "\n")
         sleep = float(os.environ.get("TOKENBENCH_FAKE_SLEEP", "0"))
         hang_after = os.environ.get("TOKENBENCH_FAKE_HANG_AFTER")
-        if hang_after and os.environ.get("TOKENBENCH_FAKE_LOG"):
-            if len(Path(os.environ["TOKENBENCH_FAKE_LOG"]).read_text().split()) > int(hang_after):
-                sleep = 300.0
+        # Counted before this cell's own line was appended: reading the count afterwards let two workers
+        # that logged cells N and N+1 at once both see N+1 and both hang, with only N-1 cells finished.
+        if hang_after and os.environ.get("TOKENBENCH_FAKE_LOG") and logged_before >= int(hang_after):
+            sleep = 300.0
         time.sleep(sleep)
         n = self.config.routes_per_track or ROUTES_PER_TRACK
         quality = _rng(cell.reducer, cell.budget).uniform(0.3, 0.9)
