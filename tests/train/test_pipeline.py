@@ -792,3 +792,42 @@ def test_next_dagger_round_pilot_trains_the_pipelines_next_round(trained, load_s
     assert json.loads(record.read_text())["complete"]
     with pytest.raises(SystemExit, match="must differ"):
         module.main(["train", "--weights", str(out), *argv])
+
+
+def test_last_round_seed_pilot_refits_only_the_last_round(trained, load_script, tmp_path):
+    """scripts/pilot_last_round_seed.py on the smoke model: the last DAgger round and stage 3 refitted
+    with another seed (own hashes), everything before it the source's, the source untouched; the refit
+    model differs from the source's and drives."""
+    from safetensors.torch import load_file
+
+    from tokenbench.train.checkpoints import adapt_path, behaviour_cloning_path, read_meta
+    from tokenbench.train.pipeline import Trainer, torch_threads
+
+    data, weights = trained
+    module = load_script("pilot_last_round_seed")
+    out = tmp_path / "pilot"
+    before = {p: p.stat().st_mtime_ns for p in weights.rglob("*") if p.is_file()}
+    argv = ["--profile", "smoke", "--weights", str(weights), "--data", str(data), "--out", str(out),
+            "--seed", "1"]
+    with torch_threads(torch.get_num_threads()):
+        assert module.main(["train", *argv, "--reducers", "random,storm"]) == 0
+    assert {p: p.stat().st_mtime_ns for p in weights.rglob("*") if p.is_file()} == before
+    bc = behaviour_cloning_path(out, "proxy")
+    assert bc.read_bytes() == behaviour_cloning_path(weights, "proxy").read_bytes()
+    source = Trainer(P, weights, data, None, "base", progress=False)
+    pilot = module.LastRoundSeedTrainer(P, out, data, 1, progress=False)
+    assert pilot.encoder_ckpt()[1] == source.encoder_ckpt()[1]
+    assert pilot.all_token_ckpt()[1] != source.all_token_ckpt()[1]
+    refit, shipped = all_token_path(out, "proxy"), all_token_path(weights, "proxy")
+    assert read_meta(refit)["config_hash"] == pilot.all_token_ckpt()[1]
+    assert read_meta(refit)["recipe"]["seed"] == 1
+    a, b = load_file(str(refit)), load_file(str(shipped))
+    assert a.keys() == b.keys() and any(not torch.equal(a[k], b[k]) for k in a)  # only the batches differ
+    assert adapt_path(out, "proxy", "storm", P.budget).is_file()
+    record = tmp_path / "drive.json"
+    with torch_threads(torch.get_num_threads()):
+        assert module.main(["drive", *argv, "--reducer", "random", "--track", "tiny", "--runs", "1",
+                            "--json", str(record)]) == 0
+    assert json.loads(record.read_text())["complete"]
+    with pytest.raises(SystemExit, match="source recipe's own seed"):
+        module.main(["train", *argv[:-1], "0"])

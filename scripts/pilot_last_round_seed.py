@@ -1,0 +1,211 @@
+"""Pilot: how much do the benchmark's rows move with the training seed of the last stage-2 fit alone?
+
+Every recipe pilot so far (docs/model.md "Recipe history") was judged against one training of the
+shipped recipe, so a difference of a few DS could be the training's own noise. This pilot measures a
+lower bound on that noise: it refits the last DAgger round of a trained model (the same data, the same
+start, round R-1's weights, the same 1,200 steps) with another seed, so only the batch draw differs,
+then adapts the chosen reducers (stage 3, the same recipe, that seed) and drives them closed loop.
+The data, the encoder, behaviour cloning and rounds 1..R-1 are the source's, untouched.
+
+    python scripts/pilot_last_round_seed.py train --weights SRC --data DATA --out OUT --seed 1 \
+        [--reducers random,qformer,storm] [--budget 120]
+    python scripts/pilot_last_round_seed.py drive --weights SRC --data DATA --out OUT --seed 1 \
+        --reducer all --track long [--runs 3] --json F
+
+`train` copies SRC's encoder and stage-2 checkpoints before the last round into OUT (SRC is never
+written), fits the last round with `--seed` and stage 3 for each reducer; both resume (a finished
+checkpoint is kept). `drive` evaluates one of OUT's models (the record of `tokenbench drive --json`,
+resumable), every tensor rounded through float16 first as `python -m tokenbench.train.ship` stores the
+shipped weights, so that the rows compare with the shipped model's (reports/default-tracks). The
+policy seed (a stochastic reducer's per-step draws) stays 0, as in `tokenbench run`: only the
+training differs.
+
+The seed enters everything the refit trains: the batch draw of the last round and of stage 3, the
+initial values of a reducer's own parameters (`with_reducer`), its stochastic draws in training. The
+pilot's checkpoints carry their own config hashes (the shipped hash plus the seed), so they are never
+mistaken for the pipeline's, and their pseudo-labels are cached under a key of their own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import shutil
+import time
+from pathlib import Path
+
+import torch
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+
+from tokenbench.agent import ModelPolicy  # noqa: E402
+from tokenbench.model.mllm import DrivingMLLM  # noqa: E402
+from tokenbench.profiles import Profile, get_profile  # noqa: E402
+from tokenbench.sim.dataset import config_hash  # noqa: E402
+from tokenbench.sim.evaluate import evaluate  # noqa: E402
+from tokenbench.train.checkpoints import (  # noqa: E402
+    all_token_path,
+    behaviour_cloning_path,
+    dagger_round_path,
+    encoder_path,
+    load_checkpoint,
+    load_prefixed,
+)
+from tokenbench.train.hashes import (  # noqa: E402
+    adapt_hash,
+    all_token_hash,
+    behaviour_cloning_hash,
+    dagger_round_hash,
+    encoder_hash,
+    needs_pseudo_labels,
+)
+from tokenbench.train.pipeline import Trainer, torch_threads, with_reducer  # noqa: E402
+from tokenbench.train.recipe import Recipe  # noqa: E402
+
+
+class LastRoundSeedTrainer(Trainer):
+    """The pipeline's Trainer with `seed` in the recipe for the last DAgger round and stage 3.
+
+    Hashes of everything before the last round are the source recipe's (seed 0), so the copied
+    checkpoints, the DAgger data folders and the feature cache are found; the last round's and stage
+    3's hashes are the source's plus the seed."""
+
+    def __init__(self, profile: Profile, root: Path, data: Path, seed: int, progress: bool) -> None:
+        super().__init__(profile, root, data, None, "base", progress)
+        if Recipe.for_profile(profile).dagger.rounds < 1 or Recipe.for_profile(profile).dagger.episodes < 1:
+            raise SystemExit(f"profile {profile.name!r} has no DAgger round to refit")
+        self.source_recipe = self.recipe
+        self.recipe = dataclasses.replace(self.recipe, seed=seed)
+        self.fit_seed = seed
+
+    def encoder_ckpt(self) -> tuple[Path, str]:
+        return encoder_path(self.root), encoder_hash(self.profile, self.source_recipe)
+
+    def behaviour_cloning_ckpt(self) -> tuple[Path, str]:
+        path = behaviour_cloning_path(self.root, self.base.llm_tag)
+        return path, behaviour_cloning_hash(self.base, self.source_recipe)
+
+    def round_ckpt(self, round_: int) -> tuple[Path, str]:
+        if round_ == 0:
+            return self.behaviour_cloning_ckpt()
+        if round_ == self.recipe.dagger.rounds:
+            return self.all_token_ckpt()
+        return dagger_round_path(self.root, self.base.llm_tag, round_), dagger_round_hash(
+            self.base, self.source_recipe, round_
+        )
+
+    def all_token_ckpt(self) -> tuple[Path, str]:
+        source = all_token_hash(self.base, self.source_recipe)
+        return all_token_path(self.root, self.base.llm_tag), self.seeded(source)
+
+    def adapt_ckpt(self, model: DrivingMLLM) -> tuple[Path, str]:
+        path, _ = super().adapt_ckpt(model)
+        return path, self.seeded(adapt_hash(model, self.source_recipe))
+
+    def seeded(self, source_hash: str) -> str:
+        return config_hash({"source": source_hash, "pilot": "last_round_seed", "seed": self.fit_seed})
+
+
+def prepare(src: Path, out: Path, rounds: int, llm_tag: str = "proxy") -> None:
+    """OUT = SRC's encoder and its stage-2 checkpoints before the last round (never its last round or
+    stage 3)."""
+    if not encoder_path(src).is_file():
+        raise SystemExit(f"{src} has no encoder ({encoder_path(src)})")
+    keep = [behaviour_cloning_path(src, llm_tag)]
+    keep += [dagger_round_path(src, llm_tag, r) for r in range(1, rounds)]
+    for path in [encoder_path(src), *keep]:
+        if not path.is_file():
+            raise SystemExit(f"{src} lacks {path.name}, which the refit starts from")
+    for path in [encoder_path(src), *keep]:
+        dest = out / path.relative_to(src)
+        if dest.is_file():
+            continue  # prepared before (resume); a copy is never refreshed
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(path.with_suffix(".json"), dest.with_suffix(".json"))
+        shutil.copy2(path, dest)
+
+
+def as_shipped(model: DrivingMLLM) -> DrivingMLLM:
+    """Every floating-point tensor a checkpoint stores (the state dict: parameters and persistent
+    buffers, not e.g. RoPE's recomputed frequencies) rounded through float16, as the shipped weights
+    are."""
+    with torch.no_grad():
+        for tensor in model.state_dict().values():
+            if tensor.is_floating_point():
+                tensor.copy_(tensor.half().float())
+    return model
+
+
+def load_model(trainer: LastRoundSeedTrainer, reducer: str, budget: int) -> DrivingMLLM:
+    trainer.encoder()
+    path, chash = trainer.all_token_ckpt()
+    if not path.is_file():
+        raise SystemExit(f"{path} is missing: run `train` first")
+    trainer.load_base(path, chash)
+    if reducer == "all":
+        return trainer.base
+    model = with_reducer(trainer.base, reducer, budget, trainer.recipe.seed)
+    path, chash = trainer.adapt_ckpt(model)
+    if not path.is_file():
+        raise SystemExit(f"{path} is missing: run `train --reducers {reducer}` first")
+    tensors, _ = load_checkpoint(path, chash)
+    load_prefixed(model.projector, tensors, "projector", path)
+    load_prefixed(model.head, tensors, "head", path)
+    load_prefixed(model.reducer, tensors, "reducer", path)
+    return model
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("command", choices=("train", "drive"))
+    ap.add_argument("--profile", default="default")
+    ap.add_argument("--weights", type=Path, required=True, help="the trained source weights directory")
+    ap.add_argument("--data", type=Path, required=True, help="its data directory (with its DAgger rounds)")
+    ap.add_argument("--out", type=Path, required=True, help="the pilot's weights directory")
+    ap.add_argument("--seed", type=int, required=True, help="the refit's seed (the source used 0)")
+    ap.add_argument("--reducers", default="random,qformer,storm", help="train: stage-3 reducers")
+    ap.add_argument("--reducer", default="all", help="drive: the model to drive")
+    ap.add_argument("--budget", type=int, default=None)
+    ap.add_argument("--track", default="long")
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--json", type=Path, default=None, help="drive: resumable results record")
+    args = ap.parse_args(argv)
+    profile = get_profile(args.profile)
+    source = Recipe.for_profile(profile)
+    if args.seed == source.seed:
+        raise SystemExit(f"--seed {args.seed} is the source recipe's own seed: that refit is the source")
+    src, out = args.weights.resolve(), args.out.resolve()
+    if src == out:
+        raise SystemExit("--out must differ from --weights (the source is never written)")
+    budget = profile.budget if args.budget is None else args.budget
+    if args.command == "train":
+        prepare(src, out, source.dagger.rounds)
+        trainer = LastRoundSeedTrainer(profile, out, args.data.resolve(), args.seed, progress=True)
+        start = time.perf_counter()
+        with torch_threads(os.cpu_count() or 1):
+            trainer.encoder()
+            trainer.all_token()
+            ids = [r for r in args.reducers.split(",") if r]
+            models = {r: with_reducer(trainer.base, r, budget, args.seed) for r in ids}
+            if any(needs_pseudo_labels(m.reducer) for m in models.values()):
+                trainer.labels()
+            for reducer in models:
+                trainer.adapt(reducer, budget)
+        print(f"last round refit with seed {args.seed} + stage 3 ({args.reducers}): "
+              f"{time.perf_counter() - start:.0f} s; timings {trainer.timings}")
+        return 0
+    torch.set_num_threads(1)
+    trainer = LastRoundSeedTrainer(profile, out, args.data.resolve(), args.seed, progress=False)
+    model = as_shipped(load_model(trainer, args.reducer, budget))
+    policy = ModelPolicy(model, seed=0)
+    _, summary = evaluate(args.track, policy, runs=args.runs, results_path=args.json,
+                          agent_config={"pilot": "last_round_seed", "seed": args.seed, "weights": str(out)})
+    ds = summary["ds"]
+    print(f"{policy.name} (last round seed {args.seed}) {args.track}: DS {ds['mean']:.1f} ± {ds['std']:.1f}  "
+          f"RC {summary['rc']['mean']:.1f}  IS {summary['is']['mean']:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
