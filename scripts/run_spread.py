@@ -18,31 +18,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from tokenbench.run.results import JsonlLog, latest_by_key
-
-
-def route_table(cells_jsonl: Path) -> pd.DataFrame:
-    """One row per (reducer, budget, track, run, route) of the cells whose latest record is ok: ds,
-    termination."""
-    rows = []
-    for cell in latest_by_key(JsonlLog(cells_jsonl).read(), "cell_id").values():
-        if cell.get("status") != "ok":
-            continue
-        for r in cell["route_results"]:
-            rows.append(
-                {
-                    "reducer": cell["reducer"],
-                    "budget": int(cell["budget"]),
-                    "track": r["track"],
-                    "run": int(cell["run"]),
-                    "route": r["route_id"],
-                    "ds": float(r["ds"]),
-                    "termination": r["termination"],
-                }
-            )
-    if not rows:
-        raise ValueError(f"{cells_jsonl}: no finished cell with route results")
-    return pd.DataFrame(rows)
+from tokenbench.run.routes import route_table
 
 
 def spread(routes: pd.DataFrame, target: float = 3.0) -> pd.DataFrame:

@@ -12,25 +12,17 @@ and the expert's path at the model's speed ("expert" records).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 from collections import Counter
 from pathlib import Path
 
 import pandas as pd
 
+from tokenbench.run.routes import route_table
 from tokenbench.sim.tracks import load_track
 
 AGENTS = {"model": "model", "learner": "model path, expert speed", "expert": "expert path, model speed"}
 ENDS = {"route_completed": "done", "collision": "coll", "route_deviation": "dev"}
-
-
-def _route_table(cells_jsonl: Path) -> pd.DataFrame:
-    """scripts/run_spread.py's reader of a run's cells (latest record per cell, status ok)."""
-    spec = importlib.util.spec_from_file_location("run_spread", Path(__file__).with_name("run_spread.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.route_table(cells_jsonl)
 
 
 def split_rows(directory: Path) -> pd.DataFrame:
@@ -82,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reducer", default="all")
     args = ap.parse_args(argv)
     cells = args.model / "cells.jsonl" if args.model.is_dir() else args.model
-    model = _route_table(cells)
+    model = route_table(cells)
     model = model[model["reducer"] == args.reducer]
     if model.empty:
         raise SystemExit(f"{cells}: no finished cells of reducer {args.reducer!r}")

@@ -5,6 +5,8 @@ from pathlib import Path
 
 import pytest
 
+from tokenbench.run.routes import route_table
+
 
 @pytest.fixture(scope="module")
 def module(load_script):
@@ -31,7 +33,7 @@ def test_rows_per_scenario_and_track(module, tmp_path, capsys):
     (tmp_path / "cells.jsonl").write_text(json.dumps(cell) + "\n" + json.dumps(other) + "\n")
     assert module.main([str(split), "--model", str(tmp_path)]) == 0
     assert "expert path, model speed" in capsys.readouterr().out
-    model = module._route_table(tmp_path / "cells.jsonl")
+    model = route_table(tmp_path / "cells.jsonl")
     frame = module.table(module.split_rows(split), model[model["reducer"] == "all"])
     assert len(frame) == 3 * 3  # (all, intersection, roundabout) x three agents
     row = {(r.scenario, r.agent): (r.episodes, r.ds, r.ends) for r in frame.itertuples()}

@@ -1,0 +1,108 @@
+"""A trained model's rows beside its seed replicates': DS per (reducer, track), and the spread.
+
+    python scripts/seed_replicate_table.py --source reports/default-tracks DIR [DIR ...]
+
+--source: a `tokenbench run` output (its cells.jsonl) of the model trained with the recipe's own
+seed. DIR: a folder of `scripts/pilot_last_round_seed.py drive --json DIR/<reducer>-<track>.json`
+records, one replicate (the same recipe refitted with another seed) per folder. For every (reducer,
+track) that the source and every replicate drove: each model's mean ± std over its runs (the std the
+issue's "<= 3" target is about), then over the models the mean and the std of their means (how far a
+row moves with the training seed); and the same for the gap DS(all) - DS(random) where both were
+driven. Only complete records are read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import pandas as pd
+
+from tokenbench.run.routes import route_table
+
+
+def replicate_rows(directory: Path) -> pd.DataFrame:
+    """One row per route result of a replicate's drive records: model, reducer, track, run, route, ds."""
+    rows = []
+    for path in sorted(directory.glob("*.json")):
+        record = json.loads(path.read_text())
+        if not record.get("complete"):
+            raise ValueError(f"{path}: the record is not complete; finish it with its drive command")
+        seed = record["config"]["agent_config"].get("seed")
+        if seed is None:
+            raise ValueError(f"{path}: not a pilot_last_round_seed.py record (no seed in its agent_config)")
+        reducer = path.stem.rsplit("-", 1)[0]
+        for r in record["results"]:
+            rows.append({"model": f"seed {seed}", "reducer": reducer, "track": r["track"],
+                         "run": int(r["seed"]), "route": r["route_id"], "ds": float(r["ds"])})
+    if not rows:
+        raise ValueError(f"{directory}: no drive records")
+    return pd.DataFrame(rows)
+
+
+def run_means(routes: pd.DataFrame) -> pd.DataFrame:
+    """Per (model, reducer, track, run): the track's mean DS over its routes."""
+    return routes.groupby(["model", "reducer", "track", "run"], as_index=False)["ds"].mean()
+
+
+def table(runs: pd.DataFrame, tracks: tuple[str, ...] = ("tiny", "short", "long")) -> pd.DataFrame:
+    """Per (reducer or gap, track) driven by every model: 'mean ± std' over runs for each model, then
+    the mean and std (ddof 1) of the models' means."""
+    models = sorted(runs["model"].unique())
+    cells = runs.groupby(["reducer", "track", "model"])["ds"].agg(["mean", "std", "count"])
+    rows = []
+    reducers = sorted(runs["reducer"].unique(), key=lambda r: (r != "all", r))
+    for reducer in [*reducers, "all - random"]:
+        for track in tracks:
+            means = {}
+            for m in models:
+                if reducer == "all - random":
+                    if ("all", track, m) not in cells.index or ("random", track, m) not in cells.index:
+                        continue
+                    gap = runs[(runs["track"] == track) & (runs["model"] == m)].pivot_table(
+                        index="run", columns="reducer", values="ds")
+                    diff = (gap["all"] - gap["random"]).dropna()  # paired by run (the same traffic)
+                    means[m] = (float(diff.mean()), float(diff.std(ddof=1)))
+                elif (reducer, track, m) in cells.index:
+                    c = cells.loc[(reducer, track, m)]
+                    means[m] = (float(c["mean"]), float(c["std"]))
+            if len(means) < len(models):
+                continue  # not driven by every model
+            row = {"row": reducer, "track": track}
+            row |= {m: f"{mu:.1f} ± {sd:.1f}" for m, (mu, sd) in means.items()}
+            over = pd.Series([mu for mu, _ in means.values()])
+            row |= {"mean over models": round(float(over.mean()), 1),
+                    "std over models": round(float(over.std(ddof=1)), 1) if len(over) > 1 else float("nan")}
+            rows.append(row)
+    if not rows:
+        raise ValueError("no (reducer, track) was driven by every model")
+    return pd.DataFrame(rows)
+
+
+def combine(source: pd.DataFrame, replicates: list[pd.DataFrame], source_seed: int = 0) -> pd.DataFrame:
+    """The source's route table (tokenbench.run.routes) and the replicates' rows, one model column."""
+    labels = [r["model"].iloc[0] for r in replicates]
+    if len(set(labels)) != len(labels) or f"seed {source_seed}" in labels:
+        raise ValueError(f"two models have the same seed: {labels} (source seed {source_seed})")
+    columns = ["model", "reducer", "track", "run", "route", "ds"]
+    source = source.assign(model=f"seed {source_seed}")[columns]
+    return pd.concat([source, *(r[columns] for r in replicates)], ignore_index=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("replicates", type=Path, nargs="+", help="folders of replicate drive records")
+    ap.add_argument("--source", type=Path, required=True,
+                    help="a tokenbench run output (or its cells.jsonl) of the source model")
+    ap.add_argument("--source-seed", type=int, default=0, help="the source recipe's seed (label only)")
+    args = ap.parse_args(argv)
+    cells = args.source / "cells.jsonl" if args.source.is_dir() else args.source
+    routes = combine(route_table(cells), [replicate_rows(d) for d in args.replicates], args.source_seed)
+    pd.set_option("display.width", 200)
+    print(table(run_means(routes)).to_string(index=False))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
