@@ -794,28 +794,26 @@ def test_next_dagger_round_pilot_trains_the_pipelines_next_round(trained, load_s
         module.main(["train", "--weights", str(out), *argv])
 
 
-def test_last_round_seed_pilot_refits_only_the_last_round(trained, load_script, tmp_path):
-    """scripts/pilot_last_round_seed.py on the smoke model: the last DAgger round and stage 3 refitted
-    with another seed (own hashes), everything before it the source's, the source untouched; the refit
-    model differs from the source's and drives."""
-    from safetensors.torch import load_file
-
+def test_refit_last_round_pilot_refits_only_the_last_round(trained, load_script, tmp_path):
+    """scripts/pilot_refit_last_round.py on the smoke model, `--set seed=1`: the last DAgger round and
+    stage 3 refitted with another seed (own hashes), everything before it the source's, the source
+    untouched; the refit model differs from the source's and drives."""
     from tokenbench.train.checkpoints import adapt_path, behaviour_cloning_path, read_meta
     from tokenbench.train.pipeline import Trainer, torch_threads
 
     data, weights = trained
-    module = load_script("pilot_last_round_seed")
+    module = load_script("pilot_refit_last_round")
     out = tmp_path / "pilot"
     before = {p: p.stat().st_mtime_ns for p in weights.rglob("*") if p.is_file()}
     argv = ["--profile", "smoke", "--weights", str(weights), "--data", str(data), "--out", str(out),
-            "--seed", "1"]
+            "--set", "seed=1"]
     with torch_threads(torch.get_num_threads()):
         assert module.main(["train", *argv, "--reducers", "random,storm"]) == 0
     assert {p: p.stat().st_mtime_ns for p in weights.rglob("*") if p.is_file()} == before
     bc = behaviour_cloning_path(out, "proxy")
     assert bc.read_bytes() == behaviour_cloning_path(weights, "proxy").read_bytes()
     source = Trainer(P, weights, data, None, "base", progress=False)
-    pilot = module.LastRoundSeedTrainer(P, out, data, 1, progress=False)
+    pilot = module.RefitTrainer(P, out, data, {"seed": 1}, progress=False)
     assert pilot.encoder_ckpt()[1] == source.encoder_ckpt()[1]
     assert pilot.all_token_ckpt()[1] != source.all_token_ckpt()[1]
     refit, shipped = all_token_path(out, "proxy"), all_token_path(weights, "proxy")
@@ -828,6 +826,39 @@ def test_last_round_seed_pilot_refits_only_the_last_round(trained, load_script, 
     with torch_threads(torch.get_num_threads()):
         assert module.main(["drive", *argv, "--reducer", "random", "--track", "tiny", "--runs", "1",
                             "--json", str(record)]) == 0
-    assert json.loads(record.read_text())["complete"]
-    with pytest.raises(SystemExit, match="source recipe's own seed"):
-        module.main(["train", *argv[:-1], "0"])
+    saved = json.loads(record.read_text())
+    assert saved["complete"] and saved["config"]["agent_config"]["seed"] == 1
+    with pytest.raises(SystemExit, match="is the source recipe"):
+        module.main(["train", *argv[:-1], "seed=0"])
+
+
+def test_refit_overrides_are_parsed_and_limited(load_script):
+    module = load_script("pilot_refit_last_round")
+    overrides = module.parse_overrides(["seed=1", "dagger.optim.lr=2e-3", "balance=sqrt"])
+    assert overrides == {"seed": 1, "dagger": {"optim": {"lr": 0.002}}, "balance": "sqrt"}
+    assert module.label(overrides) == "seed=1,dagger.optim.lr=0.002,balance=sqrt"
+    for bad in (["data.episodes=3"], ["dagger.episodes=3"], ["seed"], []):
+        with pytest.raises(SystemExit):
+            module.parse_overrides(bad)
+
+
+def test_lateral_weight_weights_the_lateral_error_and_enters_the_hashes():
+    import torch.nn.functional as F
+
+    from tokenbench.train.hashes import adapt_hash, all_token_hash, behaviour_cloning_hash
+    from tokenbench.train.objective import waypoint_l1
+    from tokenbench.train.pipeline import with_reducer
+
+    pred, target = torch.randn(4, 10, 2), torch.randn(4, 10, 2)
+    assert torch.equal(waypoint_l1(pred, target), F.l1_loss(pred, target))
+    err = (pred - target).abs()
+    assert torch.allclose(waypoint_l1(pred, target, 3.0), (err[..., 0] + 3 * err[..., 1]).mean() / 2)
+    with pytest.raises(ValueError, match="lateral_weight"):
+        waypoint_l1(pred, target, -1.0)
+    model = build_mllm(P, "all", seed=0)
+    recipe = Recipe.for_profile(P)
+    weighted = dataclasses.replace(recipe, lateral_weight=3.0)
+    assert behaviour_cloning_hash(model, weighted) != behaviour_cloning_hash(model, recipe)
+    assert all_token_hash(model, weighted) != all_token_hash(model, recipe)
+    red = with_reducer(model, "random", P.budget, 0)
+    assert adapt_hash(red, weighted) != adapt_hash(red, recipe)

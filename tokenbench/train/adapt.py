@@ -43,7 +43,8 @@ def adapt_reducer(
         return fit(
             params,
             lambda idx, step: driving_loss(
-                model, bank, samples, idx, step, recipe.seed, labels if needs else None
+                model, bank, samples, idx, step, recipe.seed, labels if needs else None,
+                lateral_weight=recipe.lateral_weight,
             ),
             len(samples),
             recipe.adapt,

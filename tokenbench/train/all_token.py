@@ -50,7 +50,9 @@ def train_all_token(
     try:
         return fit(
             params,
-            lambda idx, step: driving_loss(model, bank, samples, idx, step, recipe.seed),
+            lambda idx, step: driving_loss(
+                model, bank, samples, idx, step, recipe.seed, lateral_weight=recipe.lateral_weight
+            ),
             len(samples),
             optim or recipe.all_token,
             recipe.seed,

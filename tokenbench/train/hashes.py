@@ -8,6 +8,7 @@
     adapt      all-token hash + reducer id + budget + adaptation recipe (+ pseudo-label recipe for the
                reducers whose train_signals include pseudo_labels)
     (all-token with a DAgger round, and adapt: + the batch balancing, when it is not "none")
+    (every stage-2 and stage-3 hash: + the waypoint loss's lateral weight, when it is not 1)
 
 So changing the adaptation recipe invalidates stage 3 only, and a stale checkpoint is refused rather
 than silently reused (tokenbench.train.checkpoints.check_hash).
@@ -71,6 +72,7 @@ def behaviour_cloning_hash(model: DrivingMLLM, recipe: Recipe) -> str:
             "data": data_key(recipe),
             "seed": recipe.seed,
         }
+        | loss_key(recipe)
     )
 
 
@@ -97,7 +99,9 @@ def dagger_round_hash(model: DrivingMLLM, recipe: Recipe, round_: int) -> str:
         if round_ == 1
         else {"previous": dagger_round_hash(model, recipe, round_ - 1), "round": round_}
     )
-    return config_hash({"stage": "dagger", **previous, "dagger": per_round} | balance_key(recipe))
+    return config_hash(
+        {"stage": "dagger", **previous, "dagger": per_round} | balance_key(recipe) | loss_key(recipe)
+    )
 
 
 def uses_dagger(recipe: Recipe) -> bool:
@@ -127,7 +131,13 @@ def adapt_hash(model: DrivingMLLM, recipe: Recipe) -> str:
             "pseudo": dataclasses.asdict(recipe.pseudo) if needs_pseudo_labels(red) else None,
         }
         | balance_key(recipe)
+        | loss_key(recipe)
     )
+
+
+def loss_key(recipe: Recipe) -> dict:
+    """The waypoint loss's lateral weight, hashed only when it is not the plain l1's 1."""
+    return {} if recipe.lateral_weight == 1.0 else {"lateral_weight": recipe.lateral_weight}
 
 
 def balance_key(recipe: Recipe) -> dict:

@@ -109,6 +109,9 @@ class Recipe:
     # "sqrt" = in proportion to the square root of its count, "none" = uniform shuffled epochs.
     # tokenbench/train/balance.py says why.
     balance: str = "kind"
+    # Weight of the lateral (y) component in the waypoint l1 of stages 2 and 3 (objective.waypoint_l1);
+    # 1 = the plain l1 (hashed only when it is not 1, so earlier checkpoints keep their hashes).
+    lateral_weight: float = 1.0
     eval_samples: int = 400  # held-out samples for the open-loop errors
     pseudo: PseudoLabelRecipe = field(default_factory=PseudoLabelRecipe)
     # torch threads of the single-process stages (1, 2, pseudo-labels); 0 = every core. Stage-3 worker

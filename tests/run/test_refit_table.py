@@ -1,4 +1,4 @@
-"""scripts/seed_replicate_table.py: a source run's cells and replicate drive records as one table."""
+"""scripts/refit_table.py: a source run's cells and replicate drive records as one table."""
 
 import json
 import math
@@ -9,7 +9,7 @@ import pytest
 
 @pytest.fixture(scope="module")
 def module(load_script):
-    return load_script("seed_replicate_table")
+    return load_script("refit_table")
 
 
 def cell(reducer: str, run: int, ds: list[float]) -> dict:
@@ -23,8 +23,8 @@ def cell(reducer: str, run: int, ds: list[float]) -> dict:
 def record(path: Path, seed: int, runs: list[list[float]], complete: bool = True) -> None:
     results = [{"track": "tiny", "route_id": f"t0{i + 1}", "seed": r, "ds": d}
                for r, ds in enumerate(runs) for i, d in enumerate(ds)]
-    path.write_text(json.dumps({"complete": complete, "config": {"agent_config": {"seed": seed}},
-                                "results": results}))
+    agent = {"pilot": "last_round_seed", "seed": seed, "weights": "W"}
+    path.write_text(json.dumps({"complete": complete, "config": {"agent_config": agent}, "results": results}))
 
 
 def test_models_side_by_side_with_their_spread(module, tmp_path, capsys):
@@ -39,18 +39,18 @@ def test_models_side_by_side_with_their_spread(module, tmp_path, capsys):
     record(rep / "random-tiny.json", 1, [[50, 50], [40, 40]])
     assert module.main([str(rep), "--source", str(source)]) == 0
     out = capsys.readouterr().out
-    assert "all - random" in out and "seed 1" in out
-    routes = module.combine(module.route_table(source / "cells.jsonl"), [module.replicate_rows(rep)])
+    assert "all - random" in out and "seed=1" in out
+    routes = module.combine(module.route_table(source / "cells.jsonl"), [module.refit_rows(rep)])
     frame = module.table(module.run_means(routes))
     row = {(r["row"], r["track"]): r for r in frame.to_dict("records")}
-    # all: seed 0 runs 70, 60 -> 65 ± 7.1; seed 1 runs 90, 80 -> 85 ± 7.1; over models 75 ± 14.1
-    assert row[("all", "tiny")]["seed 0"] == "65.0 ± 7.1"
-    assert row[("all", "tiny")]["seed 1"] == "85.0 ± 7.1"
+    # all: source runs 70, 60 -> 65 ± 7.1; seed=1 runs 90, 80 -> 85 ± 7.1; over models 75 ± 14.1
+    assert row[("all", "tiny")]["source"] == "65.0 ± 7.1"
+    assert row[("all", "tiny")]["seed=1"] == "85.0 ± 7.1"
     assert row[("all", "tiny")]["mean over models"] == 75.0
     assert math.isclose(row[("all", "tiny")]["std over models"], 14.1)
     # the gap paired by run: seed 0 (70-40, 60-40) = 30, 20; seed 1 (90-50, 80-40) = 40, 40
-    assert row[("all - random", "tiny")]["seed 0"] == "25.0 ± 7.1"
-    assert row[("all - random", "tiny")]["seed 1"] == "40.0 ± 0.0"
+    assert row[("all - random", "tiny")]["source"] == "25.0 ± 7.1"
+    assert row[("all - random", "tiny")]["seed=1"] == "40.0 ± 0.0"
 
 
 def test_incomplete_or_foreign_records_are_refused(module, tmp_path):
@@ -58,12 +58,11 @@ def test_incomplete_or_foreign_records_are_refused(module, tmp_path):
     rep.mkdir()
     record(rep / "all-tiny.json", 1, [[90, 90]], complete=False)
     with pytest.raises(ValueError, match="not complete"):
-        module.replicate_rows(rep)
+        module.refit_rows(rep)
     (rep / "all-tiny.json").write_text(json.dumps({"complete": True, "config": {"agent_config": {}},
                                                    "results": []}))
-    with pytest.raises(ValueError, match="no seed"):
-        module.replicate_rows(rep)
-    record(rep / "all-tiny.json", 0, [[90, 90]])
-    with pytest.raises(ValueError, match="same seed"):
-        module.combine(module.replicate_rows(rep).drop(columns="model").assign(budget=600, termination=""),
-                       [module.replicate_rows(rep)])
+    with pytest.raises(ValueError, match="not a scripts/pilot_refit_last_round.py record"):
+        module.refit_rows(rep)
+    record(rep / "all-tiny.json", 1, [[90, 90]])
+    with pytest.raises(ValueError, match="same refit"):
+        module.combine(module.refit_rows(rep), [module.refit_rows(rep), module.refit_rows(rep)])

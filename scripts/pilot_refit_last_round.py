@@ -1,35 +1,38 @@
-"""Pilot: how much do the benchmark's rows move with the training seed of the last stage-2 fit alone?
+"""Pilot: refit the last stage-2 round (and stage 3) of a trained model under recipe overrides.
 
 Every recipe pilot so far (docs/model.md "Recipe history") was judged against one training of the
-shipped recipe, so a difference of a few DS could be the training's own noise. This pilot measures a
-lower bound on that noise: it refits the last DAgger round of a trained model (the same data, the same
-start, round R-1's weights, the same 1,200 steps) with another seed, so only the batch draw differs,
-then adapts the chosen reducers (stage 3, the same recipe, that seed) and drives them closed loop.
-The data, the encoder, behaviour cloning and rounds 1..R-1 are the source's, untouched.
+shipped recipe, so a difference of a few DS could be the training's own noise. This pilot refits the
+last DAgger round of a trained model, from the same start (round R-1's weights), on the same data, for
+the same 1,200 steps, with recipe fields overridden (`--set seed=1`: only the batch draw differs, a
+replicate that measures that noise; `--set lateral_weight=3`: a lever), then adapts the chosen reducers
+(stage 3, the same recipe with the same overrides) and drives them closed loop. The data, the encoder,
+behaviour cloning and rounds 1..R-1 are the source's, untouched.
 
-    python scripts/pilot_last_round_seed.py train --weights SRC --data DATA --out OUT --seed 1 \
-        [--reducers random,qformer,storm] [--budget 120]
-    python scripts/pilot_last_round_seed.py drive --weights SRC --data DATA --out OUT --seed 1 \
+    python scripts/pilot_refit_last_round.py train --weights SRC --data DATA --out OUT --set seed=1 \
+        [--set lateral_weight=3] [--reducers random,qformer,storm] [--budget 120]
+    python scripts/pilot_refit_last_round.py drive --weights SRC --data DATA --out OUT --set seed=1 \
         --reducer all --track long [--runs 3] --json F
 
-`train` copies SRC's encoder and stage-2 checkpoints before the last round into OUT (SRC is never
-written), fits the last round with `--seed` and stage 3 for each reducer; both resume (a finished
-checkpoint is kept). `drive` evaluates one of OUT's models (the record of `tokenbench drive --json`,
-resumable), every tensor rounded through float16 first as `python -m tokenbench.train.ship` stores the
-shipped weights, so that the rows compare with the shipped model's (reports/default-tracks). The
-policy seed (a stochastic reducer's per-step draws) stays 0, as in `tokenbench run`: only the
-training differs.
+`--set KEY=VALUE`: a Recipe field (dotted for nested ones, e.g. dagger.optim.lr=2e-3), VALUE as JSON;
+the fields that would change the data, the encoder or the rounds before the last (data.*, encoder.*,
+dagger.episodes, ...) are not what a refit can change and are refused. `train` copies SRC's encoder and
+stage-2 checkpoints before the last round into OUT (SRC is never written), fits the last round and stage
+3 for each reducer; both resume (a finished checkpoint is kept). `drive` evaluates one of OUT's models
+(the record of `tokenbench drive --json`, resumable), every tensor rounded through float16 first as
+`python -m tokenbench.train.ship` stores the shipped weights, so that the rows compare with the shipped
+model's (reports/default-tracks). The policy seed (a stochastic reducer's per-step draws) stays 0, as in
+`tokenbench run`: only the training differs.
 
-The seed enters everything the refit trains: the batch draw of the last round and of stage 3, the
-initial values of a reducer's own parameters (`with_reducer`), its stochastic draws in training. The
-pilot's checkpoints carry their own config hashes (the shipped hash plus the seed), so they are never
+A seed enters everything the refit trains: the batch draw of the last round and of stage 3, the initial
+values of a reducer's own parameters (`with_reducer`), its stochastic draws in training. The pilot's
+checkpoints carry their own config hashes (the source's hash plus the overrides), so they are never
 mistaken for the pipeline's, and their pseudo-labels are cached under a key of their own.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import json
 import os
 import shutil
 import time
@@ -61,23 +64,67 @@ from tokenbench.train.hashes import (  # noqa: E402
     needs_pseudo_labels,
 )
 from tokenbench.train.pipeline import Trainer, torch_threads, with_reducer  # noqa: E402
-from tokenbench.train.recipe import Recipe  # noqa: E402
+from tokenbench.train.recipe import Recipe, apply_overrides  # noqa: E402
+
+# Recipe fields a refit of the last round may override: how the last round and stage 3 are fitted.
+# Anything else (the data, the encoder, the DAgger collection, the rounds) would make the copied
+# checkpoints and the data folders not the ones the overridden recipe describes.
+REFITTABLE = ("seed", "lateral_weight", "balance", "dagger.optim", "adapt")
+# In the refit's config hashes and its drive records: the name of this script's first version (a
+# seed-only refit, `--seed S`), kept so that the checkpoints and records it made read the same.
+TAG = {"pilot": "last_round_seed"}
 
 
-class LastRoundSeedTrainer(Trainer):
-    """The pipeline's Trainer with `seed` in the recipe for the last DAgger round and stage 3.
+def parse_overrides(items: list[str]) -> dict:
+    """["seed=1", "dagger.optim.lr=2e-3"] -> {"seed": 1, "dagger": {"optim": {"lr": 0.002}}}."""
+    out: dict = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+        if not any(key == k or key.startswith(k + ".") for k in REFITTABLE):
+            raise SystemExit(f"--set {key}: a refit of the last round changes only {', '.join(REFITTABLE)}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw  # a bare string, e.g. balance=sqrt
+        node = out
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    if not out:
+        raise SystemExit("give at least one --set KEY=VALUE (an empty refit is the source model)")
+    return out
 
-    Hashes of everything before the last round are the source recipe's (seed 0), so the copied
-    checkpoints, the DAgger data folders and the feature cache are found; the last round's and stage
-    3's hashes are the source's plus the seed."""
 
-    def __init__(self, profile: Profile, root: Path, data: Path, seed: int, progress: bool) -> None:
+def label(overrides: dict, prefix: str = "") -> str:
+    """{"seed": 1, "dagger": {"optim": {"lr": 0.002}}} -> "seed=1,dagger.optim.lr=0.002"."""
+    parts = []
+    for key, value in overrides.items():
+        if isinstance(value, dict):
+            parts.append(label(value, f"{prefix}{key}."))
+        else:
+            parts.append(f"{prefix}{key}={value}")
+    return ",".join(parts)
+
+
+class RefitTrainer(Trainer):
+    """The pipeline's Trainer with the overridden recipe for the last DAgger round and stage 3.
+
+    Hashes of everything before the last round are the source recipe's, so the copied checkpoints, the
+    DAgger data folders and the feature cache are found; the last round's and stage 3's hashes are the
+    source's plus the overrides."""
+
+    def __init__(self, profile: Profile, root: Path, data: Path, overrides: dict, progress: bool) -> None:
         super().__init__(profile, root, data, None, "base", progress)
-        if Recipe.for_profile(profile).dagger.rounds < 1 or Recipe.for_profile(profile).dagger.episodes < 1:
+        if self.recipe.dagger.episodes < 1:
             raise SystemExit(f"profile {profile.name!r} has no DAgger round to refit")
         self.source_recipe = self.recipe
-        self.recipe = dataclasses.replace(self.recipe, seed=seed)
-        self.fit_seed = seed
+        self.recipe = apply_overrides(self.recipe, overrides, "--set")
+        if self.recipe == self.source_recipe:
+            raise SystemExit(f"--set {label(overrides)} is the source recipe: that refit is the source model")
+        self.overrides = overrides
 
     def encoder_ckpt(self) -> tuple[Path, str]:
         return encoder_path(self.root), encoder_hash(self.profile, self.source_recipe)
@@ -97,14 +144,14 @@ class LastRoundSeedTrainer(Trainer):
 
     def all_token_ckpt(self) -> tuple[Path, str]:
         source = all_token_hash(self.base, self.source_recipe)
-        return all_token_path(self.root, self.base.llm_tag), self.seeded(source)
+        return all_token_path(self.root, self.base.llm_tag), self.refitted(source)
 
     def adapt_ckpt(self, model: DrivingMLLM) -> tuple[Path, str]:
         path, _ = super().adapt_ckpt(model)
-        return path, self.seeded(adapt_hash(model, self.source_recipe))
+        return path, self.refitted(adapt_hash(model, self.source_recipe))
 
-    def seeded(self, source_hash: str) -> str:
-        return config_hash({"source": source_hash, "pilot": "last_round_seed", "seed": self.fit_seed})
+    def refitted(self, source_hash: str) -> str:
+        return config_hash({"source": source_hash, **TAG, **self.overrides})
 
 
 def prepare(src: Path, out: Path, rounds: int, llm_tag: str = "proxy") -> None:
@@ -137,7 +184,7 @@ def as_shipped(model: DrivingMLLM) -> DrivingMLLM:
     return model
 
 
-def load_model(trainer: LastRoundSeedTrainer, reducer: str, budget: int) -> DrivingMLLM:
+def load_model(trainer: RefitTrainer, reducer: str, budget: int) -> DrivingMLLM:
     trainer.encoder()
     path, chash = trainer.all_token_ckpt()
     if not path.is_file():
@@ -163,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--weights", type=Path, required=True, help="the trained source weights directory")
     ap.add_argument("--data", type=Path, required=True, help="its data directory (with its DAgger rounds)")
     ap.add_argument("--out", type=Path, required=True, help="the pilot's weights directory")
-    ap.add_argument("--seed", type=int, required=True, help="the refit's seed (the source used 0)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="a recipe override of the refit (repeatable), e.g. seed=1 or lateral_weight=3")
     ap.add_argument("--reducers", default="random,qformer,storm", help="train: stage-3 reducers")
     ap.add_argument("--reducer", default="all", help="drive: the model to drive")
     ap.add_argument("--budget", type=int, default=None)
@@ -173,36 +221,35 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     profile = get_profile(args.profile)
     source = Recipe.for_profile(profile)
-    if args.seed == source.seed:
-        raise SystemExit(f"--seed {args.seed} is the source recipe's own seed: that refit is the source")
+    overrides = parse_overrides(args.overrides)
     src, out = args.weights.resolve(), args.out.resolve()
     if src == out:
         raise SystemExit("--out must differ from --weights (the source is never written)")
     budget = profile.budget if args.budget is None else args.budget
     if args.command == "train":
         prepare(src, out, source.dagger.rounds)
-        trainer = LastRoundSeedTrainer(profile, out, args.data.resolve(), args.seed, progress=True)
+        trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, progress=True)
         start = time.perf_counter()
         with torch_threads(os.cpu_count() or 1):
             trainer.encoder()
             trainer.all_token()
             ids = [r for r in args.reducers.split(",") if r]
-            models = {r: with_reducer(trainer.base, r, budget, args.seed) for r in ids}
+            models = {r: with_reducer(trainer.base, r, budget, trainer.recipe.seed) for r in ids}
             if any(needs_pseudo_labels(m.reducer) for m in models.values()):
                 trainer.labels()
             for reducer in models:
                 trainer.adapt(reducer, budget)
-        print(f"last round refit with seed {args.seed} + stage 3 ({args.reducers}): "
+        print(f"last round refit with {label(overrides)} + stage 3 ({args.reducers}): "
               f"{time.perf_counter() - start:.0f} s; timings {trainer.timings}")
         return 0
     torch.set_num_threads(1)
-    trainer = LastRoundSeedTrainer(profile, out, args.data.resolve(), args.seed, progress=False)
+    trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, progress=False)
     model = as_shipped(load_model(trainer, args.reducer, budget))
     policy = ModelPolicy(model, seed=0)
     _, summary = evaluate(args.track, policy, runs=args.runs, results_path=args.json,
-                          agent_config={"pilot": "last_round_seed", "seed": args.seed, "weights": str(out)})
+                          agent_config={**TAG, **overrides, "weights": str(out)})
     ds = summary["ds"]
-    print(f"{policy.name} (last round seed {args.seed}) {args.track}: DS {ds['mean']:.1f} ± {ds['std']:.1f}  "
+    print(f"{policy.name} (refit {label(overrides)}) {args.track}: DS {ds['mean']:.1f} ± {ds['std']:.1f}  "
           f"RC {summary['rc']['mean']:.1f}  IS {summary['is']['mean']:.2f}")
     return 0
 

@@ -1,14 +1,14 @@
-"""A trained model's rows beside its seed replicates': DS per (reducer, track), and the spread.
+"""A trained model's rows beside its refits': DS per (reducer, track), and the spread over models.
 
-    python scripts/seed_replicate_table.py --source reports/default-tracks DIR [DIR ...]
+    python scripts/refit_table.py --source reports/default-tracks DIR [DIR ...]
 
---source: a `tokenbench run` output (its cells.jsonl) of the model trained with the recipe's own
-seed. DIR: a folder of `scripts/pilot_last_round_seed.py drive --json DIR/<reducer>-<track>.json`
-records, one replicate (the same recipe refitted with another seed) per folder. For every (reducer,
-track) that the source and every replicate drove: each model's mean ± std over its runs (the std the
-issue's "<= 3" target is about), then over the models the mean and the std of their means (how far a
-row moves with the training seed); and the same for the gap DS(all) - DS(random) where both were
-driven. Only complete records are read.
+--source: a `tokenbench run` output (its cells.jsonl) of the source model. DIR: a folder of
+`scripts/pilot_refit_last_round.py drive --json DIR/<reducer>-<track>.json` records, one refit per
+folder, labelled by its overrides ("seed=1": a replicate, the same recipe with another seed). For every
+(reducer, track) that the source and every refit drove: each model's mean ± std over its runs (the std
+the issue's "<= 3" target is about), then over the models the mean and the std of their means (with
+seed replicates only: how far a row moves with the training seed); and the same for the gap DS(all) -
+DS(random), paired by run, where both were driven. Only complete records are read.
 """
 
 from __future__ import annotations
@@ -22,19 +22,22 @@ import pandas as pd
 from tokenbench.run.routes import route_table
 
 
-def replicate_rows(directory: Path) -> pd.DataFrame:
-    """One row per route result of a replicate's drive records: model, reducer, track, run, route, ds."""
+def refit_rows(directory: Path) -> pd.DataFrame:
+    """One row per route result of a refit's drive records: model (its overrides), reducer, track, run,
+    route, ds."""
     rows = []
     for path in sorted(directory.glob("*.json")):
         record = json.loads(path.read_text())
         if not record.get("complete"):
             raise ValueError(f"{path}: the record is not complete; finish it with its drive command")
-        seed = record["config"]["agent_config"].get("seed")
-        if seed is None:
-            raise ValueError(f"{path}: not a pilot_last_round_seed.py record (no seed in its agent_config)")
+        config = dict(record["config"]["agent_config"])
+        if config.pop("pilot", None) != "last_round_seed":
+            raise ValueError(f"{path}: not a scripts/pilot_refit_last_round.py record")
+        config.pop("weights", None)
+        model = ",".join(f"{k}={v}" for k, v in sorted(config.items()))
         reducer = path.stem.rsplit("-", 1)[0]
         for r in record["results"]:
-            rows.append({"model": f"seed {seed}", "reducer": reducer, "track": r["track"],
+            rows.append({"model": model, "reducer": reducer, "track": r["track"],
                          "run": int(r["seed"]), "route": r["route_id"], "ds": float(r["ds"])})
     if not rows:
         raise ValueError(f"{directory}: no drive records")
@@ -80,25 +83,24 @@ def table(runs: pd.DataFrame, tracks: tuple[str, ...] = ("tiny", "short", "long"
     return pd.DataFrame(rows)
 
 
-def combine(source: pd.DataFrame, replicates: list[pd.DataFrame], source_seed: int = 0) -> pd.DataFrame:
-    """The source's route table (tokenbench.run.routes) and the replicates' rows, one model column."""
-    labels = [r["model"].iloc[0] for r in replicates]
-    if len(set(labels)) != len(labels) or f"seed {source_seed}" in labels:
-        raise ValueError(f"two models have the same seed: {labels} (source seed {source_seed})")
+def combine(source: pd.DataFrame, refits: list[pd.DataFrame]) -> pd.DataFrame:
+    """The source's route table (tokenbench.run.routes) and the refits' rows, one model column."""
+    labels = [r["model"].iloc[0] for r in refits]
+    if len(set(labels)) != len(labels) or "source" in labels:
+        raise ValueError(f"two folders hold the same refit: {labels}")
     columns = ["model", "reducer", "track", "run", "route", "ds"]
-    source = source.assign(model=f"seed {source_seed}")[columns]
-    return pd.concat([source, *(r[columns] for r in replicates)], ignore_index=True)
+    source = source.assign(model="source")[columns]
+    return pd.concat([source, *(r[columns] for r in refits)], ignore_index=True)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("replicates", type=Path, nargs="+", help="folders of replicate drive records")
+    ap.add_argument("refits", type=Path, nargs="+", help="folders of refit drive records")
     ap.add_argument("--source", type=Path, required=True,
                     help="a tokenbench run output (or its cells.jsonl) of the source model")
-    ap.add_argument("--source-seed", type=int, default=0, help="the source recipe's seed (label only)")
     args = ap.parse_args(argv)
     cells = args.source / "cells.jsonl" if args.source.is_dir() else args.source
-    routes = combine(route_table(cells), [replicate_rows(d) for d in args.replicates], args.source_seed)
+    routes = combine(route_table(cells), [refit_rows(d) for d in args.refits])
     pd.set_option("display.width", 200)
     print(table(run_means(routes)).to_string(index=False))
     return 0
