@@ -13,6 +13,9 @@ behaviour cloning and rounds 1..R-1 are the source's, untouched.
     python scripts/pilot_refit_last_round.py drive --weights SRC --data DATA --out OUT --set seed=1 \
         --reducer all --track long [--runs 3] --json F
 
+`--stage3-only`: keep SRC's all-token model as it is (copied) and apply the overrides to stage 3 alone
+(`--set seed=1 --stage3-only`: how far a reducer's row moves with its adaptation's seed alone).
+
 `--set KEY=VALUE`: a Recipe field (dotted for nested ones, e.g. dagger.optim.lr=2e-3), VALUE as JSON;
 the fields that would change the data, the encoder or the rounds before the last (data.*, encoder.*,
 dagger.episodes, ...) are not what a refit can change and are refused. `train` copies SRC's encoder and
@@ -70,6 +73,8 @@ from tokenbench.train.recipe import Recipe, apply_overrides  # noqa: E402
 # Anything else (the data, the encoder, the DAgger collection, the rounds) would make the copied
 # checkpoints and the data folders not the ones the overridden recipe describes.
 REFITTABLE = ("seed", "lateral_weight", "balance", "dagger.optim", "adapt")
+# What stage 3 reads of the recipe (a --stage3-only refit may override these).
+STAGE3 = ("seed", "lateral_weight", "balance", "adapt")
 # In the refit's config hashes and its drive records: the name of this script's first version (a
 # seed-only refit, `--seed S`), kept so that the checkpoints and records it made read the same.
 TAG = {"pilot": "last_round_seed"}
@@ -116,7 +121,8 @@ class RefitTrainer(Trainer):
     DAgger data folders and the feature cache are found; the last round's and stage 3's hashes are the
     source's plus the overrides."""
 
-    def __init__(self, profile: Profile, root: Path, data: Path, overrides: dict, progress: bool) -> None:
+    def __init__(self, profile: Profile, root: Path, data: Path, overrides: dict, progress: bool,
+                 stage3_only: bool = False) -> None:
         super().__init__(profile, root, data, None, "base", progress)
         if self.recipe.dagger.episodes < 1:
             raise SystemExit(f"profile {profile.name!r} has no DAgger round to refit")
@@ -124,7 +130,10 @@ class RefitTrainer(Trainer):
         self.recipe = apply_overrides(self.recipe, overrides, "--set")
         if self.recipe == self.source_recipe:
             raise SystemExit(f"--set {label(overrides)} is the source recipe: that refit is the source model")
-        self.overrides = overrides
+        if stage3_only and not all(k in STAGE3 for k in overrides):
+            raise SystemExit(f"--stage3-only: stage 3 uses only {', '.join(STAGE3)} of the recipe")
+        self.overrides = overrides | ({"stage3_only": True} if stage3_only else {})
+        self.stage3_only = stage3_only
 
     def encoder_ckpt(self) -> tuple[Path, str]:
         return encoder_path(self.root), encoder_hash(self.profile, self.source_recipe)
@@ -144,7 +153,8 @@ class RefitTrainer(Trainer):
 
     def all_token_ckpt(self) -> tuple[Path, str]:
         source = all_token_hash(self.base, self.source_recipe)
-        return all_token_path(self.root, self.base.llm_tag), self.refitted(source)
+        path = all_token_path(self.root, self.base.llm_tag)
+        return path, (source if self.stage3_only else self.refitted(source))
 
     def adapt_ckpt(self, model: DrivingMLLM) -> tuple[Path, str]:
         path, _ = super().adapt_ckpt(model)
@@ -154,13 +164,15 @@ class RefitTrainer(Trainer):
         return config_hash({"source": source_hash, **TAG, **self.overrides})
 
 
-def prepare(src: Path, out: Path, rounds: int, llm_tag: str = "proxy") -> None:
-    """OUT = SRC's encoder and its stage-2 checkpoints before the last round (never its last round or
-    stage 3)."""
+def prepare(src: Path, out: Path, rounds: int, llm_tag: str = "proxy", stage3_only: bool = False) -> None:
+    """OUT = SRC's encoder and its stage-2 checkpoints before the last round (with `stage3_only` its
+    all-token model too; never stage 3)."""
     if not encoder_path(src).is_file():
         raise SystemExit(f"{src} has no encoder ({encoder_path(src)})")
     keep = [behaviour_cloning_path(src, llm_tag)]
     keep += [dagger_round_path(src, llm_tag, r) for r in range(1, rounds)]
+    if stage3_only:
+        keep.append(all_token_path(src, llm_tag))
     for path in [encoder_path(src), *keep]:
         if not path.is_file():
             raise SystemExit(f"{src} lacks {path.name}, which the refit starts from")
@@ -212,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="the pilot's weights directory")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="a recipe override of the refit (repeatable), e.g. seed=1 or lateral_weight=3")
+    ap.add_argument("--stage3-only", action="store_true",
+                    help="keep the source's all-token model; the overrides apply to stage 3 alone")
     ap.add_argument("--reducers", default="random,qformer,storm", help="train: stage-3 reducers")
     ap.add_argument("--reducer", default="all", help="drive: the model to drive")
     ap.add_argument("--budget", type=int, default=None)
@@ -227,8 +241,8 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("--out must differ from --weights (the source is never written)")
     budget = profile.budget if args.budget is None else args.budget
     if args.command == "train":
-        prepare(src, out, source.dagger.rounds)
-        trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, progress=True)
+        prepare(src, out, source.dagger.rounds, stage3_only=args.stage3_only)
+        trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, True, args.stage3_only)
         start = time.perf_counter()
         with torch_threads(os.cpu_count() or 1):
             trainer.encoder()
@@ -239,18 +253,19 @@ def main(argv: list[str] | None = None) -> int:
                 trainer.labels()
             for reducer in models:
                 trainer.adapt(reducer, budget)
-        print(f"last round refit with {label(overrides)} + stage 3 ({args.reducers}): "
-              f"{time.perf_counter() - start:.0f} s; timings {trainer.timings}")
+        print(f"refit {label(trainer.overrides)} ({args.reducers}): {time.perf_counter() - start:.0f} s; "
+              f"timings {trainer.timings}")
         return 0
     torch.set_num_threads(1)
-    trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, progress=False)
+    trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, False, args.stage3_only)
     model = as_shipped(load_model(trainer, args.reducer, budget))
     policy = ModelPolicy(model, seed=0)
     _, summary = evaluate(args.track, policy, runs=args.runs, results_path=args.json,
-                          agent_config={**TAG, **overrides, "weights": str(out)})
+                          agent_config={**TAG, **trainer.overrides, "weights": str(out)})
     ds = summary["ds"]
-    print(f"{policy.name} (refit {label(overrides)}) {args.track}: DS {ds['mean']:.1f} ± {ds['std']:.1f}  "
-          f"RC {summary['rc']['mean']:.1f}  IS {summary['is']['mean']:.2f}")
+    print(f"{policy.name} (refit {label(trainer.overrides)}) {args.track}: "
+          f"DS {ds['mean']:.1f} ± {ds['std']:.1f}  RC {summary['rc']['mean']:.1f}  "
+          f"IS {summary['is']['mean']:.2f}")
     return 0
 
 

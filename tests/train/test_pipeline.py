@@ -799,7 +799,7 @@ def test_refit_last_round_pilot_refits_only_the_last_round(trained, load_script,
     stage 3 refitted with another seed (own hashes), everything before it the source's, the source
     untouched; the refit model differs from the source's and drives."""
     from tokenbench.train.checkpoints import adapt_path, behaviour_cloning_path, read_meta
-    from tokenbench.train.pipeline import Trainer, torch_threads
+    from tokenbench.train.pipeline import Trainer, torch_threads, with_reducer
 
     data, weights = trained
     module = load_script("pilot_refit_last_round")
@@ -830,6 +830,19 @@ def test_refit_last_round_pilot_refits_only_the_last_round(trained, load_script,
     assert saved["complete"] and saved["config"]["agent_config"]["seed"] == 1
     with pytest.raises(SystemExit, match="is the source recipe"):
         module.main(["train", *argv[:-1], "seed=0"])
+    # --stage3-only: the source's all-token model kept (its hash, its bytes), stage 3 refitted
+    only = tmp_path / "stage3"
+    argv3 = [*argv[:argv.index("--out") + 1], str(only), "--set", "seed=1", "--stage3-only"]
+    with torch_threads(torch.get_num_threads()):
+        assert module.main(["train", *argv3, "--reducers", "random"]) == 0
+    assert all_token_path(only, "proxy").read_bytes() == shipped.read_bytes()
+    kept = module.RefitTrainer(P, only, data, {"seed": 1}, False, stage3_only=True)
+    assert kept.all_token_ckpt()[1] == source.all_token_ckpt()[1]
+    red = with_reducer(kept.base, "random", P.budget, 1)
+    assert read_meta(adapt_path(only, "proxy", "random", P.budget))["config_hash"] == kept.adapt_ckpt(red)[1]
+    assert kept.adapt_ckpt(red)[1] != pilot.adapt_ckpt(red)[1]
+    with pytest.raises(SystemExit, match="stage 3 uses only"):
+        module.RefitTrainer(P, only, data, {"dagger": {"optim": {"lr": 0.1}}}, False, stage3_only=True)
 
 
 def test_refit_overrides_are_parsed_and_limited(load_script):
