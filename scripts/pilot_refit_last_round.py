@@ -1,0 +1,273 @@
+"""Pilot: refit the last stage-2 round (and stage 3) of a trained model under recipe overrides.
+
+Every recipe pilot so far (docs/model.md "Recipe history") was judged against one training of the
+shipped recipe, so a difference of a few DS could be the training's own noise. This pilot refits the
+last DAgger round of a trained model, from the same start (round R-1's weights), on the same data, for
+the same 1,200 steps, with recipe fields overridden (`--set seed=1`: only the batch draw differs, a
+replicate that measures that noise; `--set lateral_weight=3`: a lever), then adapts the chosen reducers
+(stage 3, the same recipe with the same overrides) and drives them closed loop. The data, the encoder,
+behaviour cloning and rounds 1..R-1 are the source's, untouched.
+
+    python scripts/pilot_refit_last_round.py train --weights SRC --data DATA --out OUT --set seed=1 \
+        [--set lateral_weight=3] [--reducers random,qformer,storm] [--budget 120]
+    python scripts/pilot_refit_last_round.py drive --weights SRC --data DATA --out OUT --set seed=1 \
+        --reducer all --track long [--runs 3] --json F
+
+`--stage3-only`: keep SRC's all-token model as it is (copied) and apply the overrides to stage 3 alone
+(`--set seed=1 --stage3-only`: how far a reducer's row moves with its adaptation's seed alone).
+
+`--set KEY=VALUE`: a Recipe field (dotted for nested ones, e.g. dagger.optim.lr=2e-3), VALUE as JSON;
+the fields that would change the data, the encoder or the rounds before the last (data.*, encoder.*,
+dagger.episodes, ...) are not what a refit can change and are refused. `train` copies SRC's encoder and
+stage-2 checkpoints before the last round into OUT (SRC is never written), fits the last round and stage
+3 for each reducer; both resume (a finished checkpoint is kept). `drive` evaluates one of OUT's models
+(the record of `tokenbench drive --json`, resumable), every tensor rounded through float16 first as
+`python -m tokenbench.train.ship` stores the shipped weights, so that the rows compare with the shipped
+model's (reports/default-tracks). The policy seed (a stochastic reducer's per-step draws) stays 0, as in
+`tokenbench run`: only the training differs.
+
+A seed enters everything the refit trains: the batch draw of the last round and of stage 3, the initial
+values of a reducer's own parameters (`with_reducer`), its stochastic draws in training. The pilot's
+checkpoints carry their own config hashes (the source's hash plus the overrides), so they are never
+mistaken for the pipeline's, and their pseudo-labels are cached under a key of their own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import torch
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+
+from tokenbench.agent import ModelPolicy  # noqa: E402
+from tokenbench.model.mllm import DrivingMLLM  # noqa: E402
+from tokenbench.profiles import Profile, get_profile  # noqa: E402
+from tokenbench.sim.dataset import config_hash  # noqa: E402
+from tokenbench.sim.evaluate import evaluate  # noqa: E402
+from tokenbench.train.checkpoints import (  # noqa: E402
+    all_token_path,
+    behaviour_cloning_path,
+    dagger_round_path,
+    encoder_path,
+    load_checkpoint,
+    load_prefixed,
+)
+from tokenbench.train.hashes import (  # noqa: E402
+    adapt_hash,
+    all_token_hash,
+    behaviour_cloning_hash,
+    dagger_round_hash,
+    encoder_hash,
+    needs_pseudo_labels,
+)
+from tokenbench.train.pipeline import Trainer, torch_threads, with_reducer  # noqa: E402
+from tokenbench.train.recipe import Recipe, apply_overrides  # noqa: E402
+
+# Recipe fields a refit of the last round may override: how the last round and stage 3 are fitted.
+# Anything else (the data, the encoder, the DAgger collection, the rounds) would make the copied
+# checkpoints and the data folders not the ones the overridden recipe describes.
+REFITTABLE = ("seed", "lateral_weight", "balance", "dagger.optim", "adapt")
+# What stage 3 reads of the recipe (a --stage3-only refit may override these).
+STAGE3 = ("seed", "lateral_weight", "balance", "adapt")
+# In the refit's config hashes and its drive records: the name of this script's first version (a
+# seed-only refit, `--seed S`), kept so that the checkpoints and records it made read the same.
+TAG = {"pilot": "last_round_seed"}
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """["seed=1", "dagger.optim.lr=2e-3"] -> {"seed": 1, "dagger": {"optim": {"lr": 0.002}}}."""
+    out: dict = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+        if not any(key == k or key.startswith(k + ".") for k in REFITTABLE):
+            raise SystemExit(f"--set {key}: a refit of the last round changes only {', '.join(REFITTABLE)}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw  # a bare string, e.g. balance=sqrt
+        node = out
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    if not out:
+        raise SystemExit("give at least one --set KEY=VALUE (an empty refit is the source model)")
+    return out
+
+
+def label(overrides: dict, prefix: str = "") -> str:
+    """{"seed": 1, "dagger": {"optim": {"lr": 0.002}}} -> "seed=1,dagger.optim.lr=0.002"."""
+    parts = []
+    for key, value in overrides.items():
+        if isinstance(value, dict):
+            parts.append(label(value, f"{prefix}{key}."))
+        else:
+            parts.append(f"{prefix}{key}={value}")
+    return ",".join(parts)
+
+
+class RefitTrainer(Trainer):
+    """The pipeline's Trainer with the overridden recipe for the last DAgger round and stage 3.
+
+    Hashes of everything before the last round are the source recipe's, so the copied checkpoints, the
+    DAgger data folders and the feature cache are found; the last round's and stage 3's hashes are the
+    source's plus the overrides."""
+
+    def __init__(self, profile: Profile, root: Path, data: Path, overrides: dict, progress: bool,
+                 stage3_only: bool = False) -> None:
+        super().__init__(profile, root, data, None, "base", progress)
+        if self.recipe.dagger.episodes < 1:
+            raise SystemExit(f"profile {profile.name!r} has no DAgger round to refit")
+        self.source_recipe = self.recipe
+        self.recipe = apply_overrides(self.recipe, overrides, "--set")
+        if self.recipe == self.source_recipe:
+            raise SystemExit(f"--set {label(overrides)} is the source recipe: that refit is the source model")
+        if stage3_only and not all(k in STAGE3 for k in overrides):
+            raise SystemExit(f"--stage3-only: stage 3 uses only {', '.join(STAGE3)} of the recipe")
+        self.overrides = overrides | ({"stage3_only": True} if stage3_only else {})
+        self.stage3_only = stage3_only
+
+    def encoder_ckpt(self) -> tuple[Path, str]:
+        return encoder_path(self.root), encoder_hash(self.profile, self.source_recipe)
+
+    def behaviour_cloning_ckpt(self) -> tuple[Path, str]:
+        path = behaviour_cloning_path(self.root, self.base.llm_tag)
+        return path, behaviour_cloning_hash(self.base, self.source_recipe)
+
+    def round_ckpt(self, round_: int) -> tuple[Path, str]:
+        if round_ == 0:
+            return self.behaviour_cloning_ckpt()
+        if round_ == self.recipe.dagger.rounds:
+            return self.all_token_ckpt()
+        return dagger_round_path(self.root, self.base.llm_tag, round_), dagger_round_hash(
+            self.base, self.source_recipe, round_
+        )
+
+    def all_token_ckpt(self) -> tuple[Path, str]:
+        source = all_token_hash(self.base, self.source_recipe)
+        path = all_token_path(self.root, self.base.llm_tag)
+        return path, (source if self.stage3_only else self.refitted(source))
+
+    def adapt_ckpt(self, model: DrivingMLLM) -> tuple[Path, str]:
+        path, _ = super().adapt_ckpt(model)
+        return path, self.refitted(adapt_hash(model, self.source_recipe))
+
+    def refitted(self, source_hash: str) -> str:
+        return config_hash({"source": source_hash, **TAG, **self.overrides})
+
+
+def prepare(src: Path, out: Path, rounds: int, llm_tag: str = "proxy", stage3_only: bool = False) -> None:
+    """OUT = SRC's encoder and its stage-2 checkpoints before the last round (with `stage3_only` its
+    all-token model too; never stage 3)."""
+    if not encoder_path(src).is_file():
+        raise SystemExit(f"{src} has no encoder ({encoder_path(src)})")
+    keep = [behaviour_cloning_path(src, llm_tag)]
+    keep += [dagger_round_path(src, llm_tag, r) for r in range(1, rounds)]
+    if stage3_only:
+        keep.append(all_token_path(src, llm_tag))
+    for path in [encoder_path(src), *keep]:
+        if not path.is_file():
+            raise SystemExit(f"{src} lacks {path.name}, which the refit starts from")
+    for path in [encoder_path(src), *keep]:
+        dest = out / path.relative_to(src)
+        if dest.is_file():
+            continue  # prepared before (resume); a copy is never refreshed
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(path.with_suffix(".json"), dest.with_suffix(".json"))
+        shutil.copy2(path, dest)
+
+
+def as_shipped(model: DrivingMLLM) -> DrivingMLLM:
+    """Every floating-point tensor a checkpoint stores (the state dict: parameters and persistent
+    buffers, not e.g. RoPE's recomputed frequencies) rounded through float16, as the shipped weights
+    are."""
+    with torch.no_grad():
+        for tensor in model.state_dict().values():
+            if tensor.is_floating_point():
+                tensor.copy_(tensor.half().float())
+    return model
+
+
+def load_model(trainer: RefitTrainer, reducer: str, budget: int) -> DrivingMLLM:
+    trainer.encoder()
+    path, chash = trainer.all_token_ckpt()
+    if not path.is_file():
+        raise SystemExit(f"{path} is missing: run `train` first")
+    trainer.load_base(path, chash)
+    if reducer == "all":
+        return trainer.base
+    model = with_reducer(trainer.base, reducer, budget, trainer.recipe.seed)
+    path, chash = trainer.adapt_ckpt(model)
+    if not path.is_file():
+        raise SystemExit(f"{path} is missing: run `train --reducers {reducer}` first")
+    tensors, _ = load_checkpoint(path, chash)
+    load_prefixed(model.projector, tensors, "projector", path)
+    load_prefixed(model.head, tensors, "head", path)
+    load_prefixed(model.reducer, tensors, "reducer", path)
+    return model
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("command", choices=("train", "drive"))
+    ap.add_argument("--profile", default="default")
+    ap.add_argument("--weights", type=Path, required=True, help="the trained source weights directory")
+    ap.add_argument("--data", type=Path, required=True, help="its data directory (with its DAgger rounds)")
+    ap.add_argument("--out", type=Path, required=True, help="the pilot's weights directory")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="a recipe override of the refit (repeatable), e.g. seed=1 or lateral_weight=3")
+    ap.add_argument("--stage3-only", action="store_true",
+                    help="keep the source's all-token model; the overrides apply to stage 3 alone")
+    ap.add_argument("--reducers", default="random,qformer,storm", help="train: stage-3 reducers")
+    ap.add_argument("--reducer", default="all", help="drive: the model to drive")
+    ap.add_argument("--budget", type=int, default=None)
+    ap.add_argument("--track", default="long")
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--json", type=Path, default=None, help="drive: resumable results record")
+    args = ap.parse_args(argv)
+    profile = get_profile(args.profile)
+    source = Recipe.for_profile(profile)
+    overrides = parse_overrides(args.overrides)
+    src, out = args.weights.resolve(), args.out.resolve()
+    if src == out:
+        raise SystemExit("--out must differ from --weights (the source is never written)")
+    budget = profile.budget if args.budget is None else args.budget
+    if args.command == "train":
+        prepare(src, out, source.dagger.rounds, stage3_only=args.stage3_only)
+        trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, True, args.stage3_only)
+        start = time.perf_counter()
+        with torch_threads(os.cpu_count() or 1):
+            trainer.encoder()
+            trainer.all_token()
+            ids = [r for r in args.reducers.split(",") if r]
+            models = {r: with_reducer(trainer.base, r, budget, trainer.recipe.seed) for r in ids}
+            if any(needs_pseudo_labels(m.reducer) for m in models.values()):
+                trainer.labels()
+            for reducer in models:
+                trainer.adapt(reducer, budget)
+        print(f"refit {label(trainer.overrides)} ({args.reducers}): {time.perf_counter() - start:.0f} s; "
+              f"timings {trainer.timings}")
+        return 0
+    torch.set_num_threads(1)
+    trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, False, args.stage3_only)
+    model = as_shipped(load_model(trainer, args.reducer, budget))
+    policy = ModelPolicy(model, seed=0)
+    _, summary = evaluate(args.track, policy, runs=args.runs, results_path=args.json,
+                          agent_config={**TAG, **trainer.overrides, "weights": str(out)})
+    ds = summary["ds"]
+    print(f"{policy.name} (refit {label(trainer.overrides)}) {args.track}: "
+          f"DS {ds['mean']:.1f} ± {ds['std']:.1f}  RC {summary['rc']['mean']:.1f}  "
+          f"IS {summary['is']['mean']:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
