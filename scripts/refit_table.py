@@ -52,7 +52,7 @@ def run_means(routes: pd.DataFrame) -> pd.DataFrame:
 def table(runs: pd.DataFrame, tracks: tuple[str, ...] = ("tiny", "short", "long")) -> pd.DataFrame:
     """Per (reducer or gap, track) driven by every model: 'mean ± std' over runs for each model, then
     the mean and std (ddof 1) of the models' means."""
-    models = sorted(runs["model"].unique())
+    models = sorted(runs["model"].unique(), key=lambda m: (m != "source", m))  # the source first
     cells = runs.groupby(["reducer", "track", "model"])["ds"].agg(["mean", "std", "count"])
     rows = []
     reducers = sorted(runs["reducer"].unique(), key=lambda r: (r != "all", r))
