@@ -39,6 +39,8 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -58,14 +60,7 @@ from tokenbench.train.checkpoints import (  # noqa: E402
     load_checkpoint,
     load_prefixed,
 )
-from tokenbench.train.hashes import (  # noqa: E402
-    adapt_hash,
-    all_token_hash,
-    behaviour_cloning_hash,
-    dagger_round_hash,
-    encoder_hash,
-    needs_pseudo_labels,
-)
+from tokenbench.train.hashes import needs_pseudo_labels  # noqa: E402
 from tokenbench.train.pipeline import Trainer, torch_threads, with_reducer  # noqa: E402
 from tokenbench.train.recipe import Recipe, apply_overrides  # noqa: E402
 
@@ -135,30 +130,38 @@ class RefitTrainer(Trainer):
         self.overrides = overrides | ({"stage3_only": True} if stage3_only else {})
         self.stage3_only = stage3_only
 
+    @contextmanager
+    def hashing_as_source(self) -> Iterator[None]:
+        """The pipeline's own hash methods, computed with the source recipe (restores on exit, nests)."""
+        saved, self.recipe = self.recipe, self.source_recipe
+        try:
+            yield
+        finally:
+            self.recipe = saved
+
     def encoder_ckpt(self) -> tuple[Path, str]:
-        return encoder_path(self.root), encoder_hash(self.profile, self.source_recipe)
+        with self.hashing_as_source():
+            return super().encoder_ckpt()
 
     def behaviour_cloning_ckpt(self) -> tuple[Path, str]:
-        path = behaviour_cloning_path(self.root, self.base.llm_tag)
-        return path, behaviour_cloning_hash(self.base, self.source_recipe)
+        with self.hashing_as_source():
+            return super().behaviour_cloning_ckpt()
 
     def round_ckpt(self, round_: int) -> tuple[Path, str]:
-        if round_ == 0:
-            return self.behaviour_cloning_ckpt()
         if round_ == self.recipe.dagger.rounds:
             return self.all_token_ckpt()
-        return dagger_round_path(self.root, self.base.llm_tag, round_), dagger_round_hash(
-            self.base, self.source_recipe, round_
-        )
+        with self.hashing_as_source():
+            return super().round_ckpt(round_)
 
     def all_token_ckpt(self) -> tuple[Path, str]:
-        source = all_token_hash(self.base, self.source_recipe)
-        path = all_token_path(self.root, self.base.llm_tag)
+        with self.hashing_as_source():
+            path, source = super().all_token_ckpt()
         return path, (source if self.stage3_only else self.refitted(source))
 
     def adapt_ckpt(self, model: DrivingMLLM) -> tuple[Path, str]:
-        path, _ = super().adapt_ckpt(model)
-        return path, self.refitted(adapt_hash(model, self.source_recipe))
+        with self.hashing_as_source():
+            path, source = super().adapt_ckpt(model)
+        return path, self.refitted(source)
 
     def refitted(self, source_hash: str) -> str:
         return config_hash({"source": source_hash, **TAG, **self.overrides})
