@@ -16,6 +16,12 @@ behaviour cloning and rounds 1..R-1 are the source's, untouched.
 `--stage3-only`: keep SRC's all-token model as it is (copied) and apply the overrides to stage 3 alone
 (`--set seed=1 --stage3-only`: how far a reducer's row moves with its adaptation's seed alone).
 
+`--labels-from FILE`: stage 3 of the SToRM family trains on the pseudo-labels in FILE (a cached
+`<data>/cache/pseudo-labels-*.safetensors` of another all-token model, for the same stage-3 samples)
+instead of its own all-token model's: a transplant that tells whether a SToRM row follows its labels or
+the frozen LLM it is adapted to. FILE's content hash enters stage 3's config hash only; with it, `--set`
+may be left out (`--stage3-only --labels-from FILE`: the source's model, another model's labels).
+
 `--set KEY=VALUE`: a Recipe field (dotted for nested ones, e.g. dagger.optim.lr=2e-3), VALUE as JSON;
 the fields that would change the data, the encoder or the rounds before the last (data.*, encoder.*,
 dagger.episodes, ...) are not what a refit can change and are refused. `train` copies SRC's encoder and
@@ -35,6 +41,7 @@ mistaken for the pipeline's, and their pseudo-labels are cached under a key of t
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shutil
@@ -46,6 +53,8 @@ from pathlib import Path
 import torch
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+
+from safetensors.torch import load_file  # noqa: E402
 
 from tokenbench.agent import ModelPolicy  # noqa: E402
 from tokenbench.model.mllm import DrivingMLLM  # noqa: E402
@@ -93,8 +102,6 @@ def parse_overrides(items: list[str]) -> dict:
         for part in parents:
             node = node.setdefault(part, {})
         node[leaf] = value
-    if not out:
-        raise SystemExit("give at least one --set KEY=VALUE (an empty refit is the source model)")
     return out
 
 
@@ -117,18 +124,22 @@ class RefitTrainer(Trainer):
     source's plus the overrides."""
 
     def __init__(self, profile: Profile, root: Path, data: Path, overrides: dict, progress: bool,
-                 stage3_only: bool = False) -> None:
+                 stage3_only: bool = False, labels_from: Path | None = None) -> None:
         super().__init__(profile, root, data, None, "base", progress)
         if self.recipe.dagger.episodes < 1:
             raise SystemExit(f"profile {profile.name!r} has no DAgger round to refit")
         self.source_recipe = self.recipe
         self.recipe = apply_overrides(self.recipe, overrides, "--set")
-        if self.recipe == self.source_recipe:
-            raise SystemExit(f"--set {label(overrides)} is the source recipe: that refit is the source model")
+        if self.recipe == self.source_recipe and labels_from is None:
+            raise SystemExit(f"--set {label(overrides) or '(none)'} is the source recipe: that refit is the "
+                             "source model")
         if stage3_only and not all(k in STAGE3 for k in overrides):
             raise SystemExit(f"--stage3-only: stage 3 uses only {', '.join(STAGE3)} of the recipe")
         self.overrides = overrides | ({"stage3_only": True} if stage3_only else {})
         self.stage3_only = stage3_only
+        self.labels_from = labels_from
+        # stage 3 only: the all-token model (and its hash) is the one the labels are transplanted into
+        self.stage3_keys = {"labels_from": file_digest(labels_from)} if labels_from else {}
 
     @contextmanager
     def hashing_as_source(self) -> Iterator[None]:
@@ -161,10 +172,30 @@ class RefitTrainer(Trainer):
     def adapt_ckpt(self, model: DrivingMLLM) -> tuple[Path, str]:
         with self.hashing_as_source():
             path, source = super().adapt_ckpt(model)
-        return path, self.refitted(source)
+        return path, self.refitted(source, **self.stage3_keys)
 
-    def refitted(self, source_hash: str) -> str:
-        return config_hash({"source": source_hash, **TAG, **self.overrides})
+    def refitted(self, source_hash: str, **extra: str) -> str:
+        return config_hash({"source": source_hash, **TAG, **self.overrides, **extra})
+
+    def labels(self) -> torch.Tensor:
+        """The pipeline's pseudo-labels, or with `labels_from` that file's (checked against the stage-3
+        samples: one row per sample, one column per visual token)."""
+        if self.labels_from is None:
+            return super().labels()
+        labels = load_file(str(self.labels_from)).get("labels")
+        want = (len(self.adapt_samples()), self.profile.total_tokens)
+        if labels is None or tuple(labels.shape) != want:
+            got = None if labels is None else tuple(labels.shape)
+            raise SystemExit(f"--labels-from {self.labels_from}: 'labels' of shape {got}, expected {want} "
+                             "(the stage-3 samples x visual tokens of this data and profile)")
+        return labels
+
+
+def file_digest(path: Path) -> str:
+    """The first 16 hex digits of a file's sha256: what a transplanted label file is keyed by."""
+    if not path.is_file():
+        raise SystemExit(f"--labels-from {path}: no such file")
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
 def prepare(src: Path, out: Path, rounds: int, llm_tag: str = "proxy", stage3_only: bool = False) -> None:
@@ -229,6 +260,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="a recipe override of the refit (repeatable), e.g. seed=1 or lateral_weight=3")
     ap.add_argument("--stage3-only", action="store_true",
                     help="keep the source's all-token model; the overrides apply to stage 3 alone")
+    ap.add_argument("--labels-from", type=Path, default=None, metavar="FILE",
+                    help="stage 3 of the SToRM family on these cached pseudo-labels (another model's)")
     ap.add_argument("--reducers", default="random,qformer,storm", help="train: stage-3 reducers")
     ap.add_argument("--reducer", default="all", help="drive: the model to drive")
     ap.add_argument("--budget", type=int, default=None)
@@ -239,13 +272,18 @@ def main(argv: list[str] | None = None) -> int:
     profile = get_profile(args.profile)
     source = Recipe.for_profile(profile)
     overrides = parse_overrides(args.overrides)
+    labels_from = args.labels_from.resolve() if args.labels_from else None
+    if not overrides and labels_from is None:
+        raise SystemExit("give at least one --set KEY=VALUE or --labels-from FILE (an empty refit is the "
+                         "source model)")
     src, out = args.weights.resolve(), args.out.resolve()
     if src == out:
         raise SystemExit("--out must differ from --weights (the source is never written)")
     budget = profile.budget if args.budget is None else args.budget
     if args.command == "train":
         prepare(src, out, source.dagger.rounds, stage3_only=args.stage3_only)
-        trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, True, args.stage3_only)
+        trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, True, args.stage3_only,
+                               labels_from)
         start = time.perf_counter()
         with torch_threads(os.cpu_count() or 1):
             trainer.encoder()
@@ -260,13 +298,14 @@ def main(argv: list[str] | None = None) -> int:
               f"timings {trainer.timings}")
         return 0
     torch.set_num_threads(1)
-    trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, False, args.stage3_only)
+    trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, False, args.stage3_only, labels_from)
     model = as_shipped(load_model(trainer, args.reducer, budget))
     policy = ModelPolicy(model, seed=0)
+    refit = trainer.overrides | (trainer.stage3_keys if args.reducer != "all" else {})
     _, summary = evaluate(args.track, policy, runs=args.runs, results_path=args.json,
-                          agent_config={**TAG, **trainer.overrides, "weights": str(out)})
+                          agent_config={**TAG, **refit, "weights": str(out)})
     ds = summary["ds"]
-    print(f"{policy.name} (refit {label(trainer.overrides)}) {args.track}: "
+    print(f"{policy.name} (refit {label(refit)}) {args.track}: "
           f"DS {ds['mean']:.1f} ± {ds['std']:.1f}  RC {summary['rc']['mean']:.1f}  "
           f"IS {summary['is']['mean']:.2f}")
     return 0

@@ -850,9 +850,51 @@ def test_refit_overrides_are_parsed_and_limited(load_script):
     overrides = module.parse_overrides(["seed=1", "dagger.optim.lr=2e-3", "balance=sqrt"])
     assert overrides == {"seed": 1, "dagger": {"optim": {"lr": 0.002}}, "balance": "sqrt"}
     assert module.label(overrides) == "seed=1,dagger.optim.lr=0.002,balance=sqrt"
-    for bad in (["data.episodes=3"], ["dagger.episodes=3"], ["seed"], []):
+    for bad in (["data.episodes=3"], ["dagger.episodes=3"], ["seed"]):
         with pytest.raises(SystemExit):
             module.parse_overrides(bad)
+    with pytest.raises(SystemExit, match="an empty refit is the source model"):
+        module.main(["train", "--weights", "w", "--data", "d", "--out", "o"])
+
+
+def test_refit_stage3_trains_on_transplanted_pseudo_labels(trained, load_script, tmp_path):
+    """`--stage3-only --labels-from FILE`: SToRM's stage 3 on the source's all-token model with FILE's
+    pseudo-labels. The source's own labels give the source's own SToRM weights (nothing else changes);
+    other labels give other weights; the file enters the stage-3 hash; a wrong shape is refused."""
+    from safetensors.torch import save_file
+
+    from tokenbench.train.checkpoints import adapt_path, read_meta
+    from tokenbench.train.pipeline import Trainer, torch_threads, with_reducer
+
+    data, weights = trained
+    module = load_script("pilot_refit_last_round")
+    source = Trainer(P, weights, data, None, "base", progress=False)
+    own, flipped, wrong = (tmp_path / f"{name}.safetensors" for name in ("own", "flip", "bad"))
+    labels = source.labels()
+    save_file({"labels": labels}, str(own))
+    save_file({"labels": labels.flip(1).contiguous()}, str(flipped))
+    save_file({"labels": labels[:, :-1].contiguous()}, str(wrong))
+
+    def train(out, labels_file):
+        argv = ["train", "--profile", "smoke", "--weights", str(weights), "--data", str(data),
+                "--out", str(out), "--stage3-only", "--labels-from", str(labels_file), "--reducers", "storm"]
+        with torch_threads(torch.get_num_threads()):
+            assert module.main(argv) == 0
+        return load_file(str(adapt_path(out, "proxy", "storm", P.budget)))
+
+    same, other = train(tmp_path / "own", own), train(tmp_path / "flip", flipped)
+    shipped = load_file(str(adapt_path(weights, "proxy", "storm", P.budget)))
+    assert same.keys() == shipped.keys() and all(torch.equal(same[k], shipped[k]) for k in same)
+    assert any(not torch.equal(other[k], shipped[k]) for k in other)
+    pilot = module.RefitTrainer(P, tmp_path / "flip", data, {}, False, stage3_only=True, labels_from=flipped)
+    storm = with_reducer(pilot.base, "storm", P.budget, pilot.recipe.seed)
+    recorded = read_meta(adapt_path(tmp_path / "flip", "proxy", "storm", P.budget))["config_hash"]
+    assert recorded == pilot.adapt_ckpt(storm)[1] != source.adapt_ckpt(storm)[1]
+    assert pilot.all_token_ckpt()[1] == source.all_token_ckpt()[1]
+    with pytest.raises(SystemExit, match="expected"):
+        train(tmp_path / "bad", wrong)
+    with pytest.raises(SystemExit, match="no such file"):
+        train(tmp_path / "none", tmp_path / "missing.safetensors")
 
 
 def test_lateral_weight_weights_the_lateral_error_and_enters_the_hashes():
