@@ -917,3 +917,68 @@ def test_lateral_weight_weights_the_lateral_error_and_enters_the_hashes():
     assert all_token_hash(model, weighted) != all_token_hash(model, recipe)
     red = with_reducer(model, "random", P.budget, 0)
     assert adapt_hash(red, weighted) != adapt_hash(red, recipe)
+
+
+def test_training_replicate_refits_what_the_seed_refit_pilot_refits(trained, load_script, tmp_path):
+    """`ensure_trained(..., replicate=1)` refits the last DAgger round and stage 3 with seed + 1 beside
+    the recipe's own checkpoints (which stay as they are): tensor for tensor what
+    `scripts/pilot_refit_last_round.py --set seed=1` measured, under hashes of its own; it loads only as
+    replicate 1; the recipe's own model is not it."""
+    import shutil
+
+    from tokenbench.train.checkpoints import read_meta
+    from tokenbench.train.pipeline import Trainer, torch_threads
+
+    data, weights = trained
+    root = tmp_path / "w"
+    shutil.copytree(weights, root)
+    before = {p: p.read_bytes() for p in root.rglob("*.safetensors")}
+    ensure_trained(P, ["random", "storm"], "finetune", data_dir=data, weights_dir=root, progress=False,
+                   replicate=1)
+    assert all(p.read_bytes() == b for p, b in before.items())
+    mine = {"all": all_token_path(root, "proxy", 1), "storm": adapt_path(root, "proxy", "storm", P.budget, 1),
+            "random": adapt_path(root, "proxy", "random", P.budget, 1)}
+    assert all(p.is_file() and p not in before for p in mine.values())
+    assert read_meta(mine["all"])["recipe"]["replicate"] == 1
+
+    pilot = tmp_path / "pilot"
+    with torch_threads(torch.get_num_threads()):
+        assert load_script("pilot_refit_last_round").main(
+            ["train", "--profile", "smoke", "--weights", str(weights), "--data", str(data),
+             "--out", str(pilot), "--set", "seed=1", "--reducers", "random,storm"]) == 0
+    theirs = {"all": all_token_path(pilot, "proxy"), "storm": adapt_path(pilot, "proxy", "storm", P.budget),
+              "random": adapt_path(pilot, "proxy", "random", P.budget)}
+    for name in mine:
+        a, b = load_file(str(mine[name])), load_file(str(theirs[name]))
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
+
+    own = Trainer(P, root, data, None, "base", progress=False)
+    rep1 = Trainer(P, root, data, None, "base", progress=False, replicate=1)
+    rep2 = Trainer(P, root, data, None, "base", progress=False, replicate=2)
+    assert own.encoder_ckpt() == rep1.encoder_ckpt() and own.round_ckpt(0) == rep1.round_ckpt(0)
+    assert len({own.all_token_ckpt()[1], rep1.all_token_ckpt()[1], rep2.all_token_ckpt()[1]}) == 3
+    m1, m0 = build_mllm(P, "storm", weights=root, replicate=1), build_mllm(P, "storm", weights=root)
+    s1, s0 = m1.state_dict(), m0.state_dict()
+    assert any(not torch.equal(s1[k], s0[k]) for k in s1 if k.startswith("llm."))
+    shutil.copyfile(mine["all"], all_token_path(root, "proxy", 2))  # replicate 1's file under 2's name
+    with pytest.raises(CheckpointError):
+        build_mllm(P, "all", weights=root, replicate=2)
+    with pytest.raises(CheckpointError, match="--replicate 3"):
+        build_mllm(P, "all", weights=root, replicate=3)
+
+
+def test_replicate_needs_a_dagger_round_and_a_non_negative_number(trained, capsys):
+    from tokenbench.train.hashes import check_replicable
+    from tokenbench.train.recipe import DaggerRecipe
+
+    with pytest.raises(ValueError, match="no DAgger round"):
+        check_replicable(Recipe(dagger=DaggerRecipe(episodes=0), replicate=1))
+    check_replicable(Recipe(dagger=DaggerRecipe(episodes=0)))  # the recipe's own training: fine
+    with pytest.raises(ValueError, match="replicate must be >= 0"):
+        Recipe(replicate=-1)
+    data, weights = trained
+    for command in (["train", "--profile", "smoke", "--data", str(data), "--out", str(weights)],
+                    ["drive", "--profile", "smoke", "--reducer", "all", "--track", "tiny"]):
+        with pytest.raises(SystemExit) as exit_:
+            cli_main([*command, "--replicate", "-1"])
+        assert exit_.value.code == 2 and "--replicate must be >= 0" in capsys.readouterr().err

@@ -84,8 +84,12 @@ def build_model_policy(
     device: str | torch.device = "cpu",
     seed: int = 0,
     train_missing: bool = True,
+    replicate: int = 0,
 ) -> ModelPolicy:
     """The trained model for (reducer, budget) under `protocol`, wrapped as a Policy.
+
+    replicate: a training replicate S > 0 (docs/model.md "Training replicates"): its refitted last DAgger
+    round and stage 3 (trained first when missing and `train_missing`); 0 = the recipe's own training.
 
     weights: a weights directory; None = tokenbench.train.weights_dir(profile), training whatever is missing
     there first when `train_missing` (a no-op with the shipped default weights at the profile's budget).
@@ -101,10 +105,12 @@ def build_model_policy(
         weights = weights_dir(prof)
         if train_missing:
             weights = ensure_trained(
-                prof, [reducer], protocol, weights_dir=weights, budget=budget, llm=llm_path, llm_size=llm_size
+                prof, [reducer], protocol, weights_dir=weights, budget=budget, llm=llm_path,
+                llm_size=llm_size, replicate=replicate,
             )
     model = build_mllm(
-        prof, reducer, budget, weights=weights, llm_path=llm_path, protocol=protocol, llm_size=llm_size
+        prof, reducer, budget, weights=weights, llm_path=llm_path, protocol=protocol, llm_size=llm_size,
+        replicate=replicate,
     )
     model.to(device)
     return ModelPolicy(model, seed=seed)

@@ -36,6 +36,9 @@ def register(subparsers) -> None:
     m.add_argument("--weights", type=Path, default=None, help="model weights directory")
     m.add_argument("--llm", default=None, help="LLM: 'base', 'large' or a local checkpoint path")
     m.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    m.add_argument("--replicate", type=int, default=0, metavar="S",
+                   help="training replicate S of the weights (docs/model.md 'Training replicates'; "
+                   "default 0, the recipe's own)")
     p.set_defaults(func=run)
 
 
@@ -51,6 +54,8 @@ def build_policy(args: argparse.Namespace):
         return make_policy(agent), {"agent": agent}
     if not args.reducer:
         raise UsageError("--agent model needs --reducer NAME")
+    if args.replicate < 0:
+        raise UsageError(f"--replicate must be >= 0 (0 = the recipe's own training), got {args.replicate}")
     try:
         from ..agent import build_model_policy
     except ImportError as err:
@@ -60,15 +65,18 @@ def build_policy(args: argparse.Namespace):
     if protocol is None:  # whatever tokenbench.agent calls its default protocol
         default = inspect.signature(build_model_policy).parameters.get("protocol")
         protocol = default.default if default is not None else None
+    extra = {"replicate": args.replicate} if args.replicate else {}
     try:
         policy = build_model_policy(reducer=args.reducer, budget=args.budget, profile=args.profile,
                                     protocol=protocol, weights=args.weights, llm=args.llm, device=args.device,
-                                    seed=args.seed)
+                                    seed=args.seed, **extra)
     except (ValueError, FileNotFoundError) as err:
         raise UsageError(f"cannot build the model agent: {err}") from err
     config = {"agent": "model", "reducer": args.reducer, "budget": args.budget, "profile": args.profile,
               "protocol": protocol, "weights": str(args.weights) if args.weights else None,
               "llm": str(args.llm) if args.llm else None, "device": args.device}
+    if args.replicate:  # only then: records made before replicates existed keep their configs
+        config["replicate"] = args.replicate
     return policy, config
 
 

@@ -5,6 +5,7 @@
     tokenbench train --profile default --reducers storm,random --budget 120
     tokenbench train --profile default --llm PATH         # a local HF checkpoint, frozen from the start
     tokenbench train --profile default --llm-size large   # the larger proxy LLM
+    tokenbench train --profile default --reducers all,storm --replicate 1   # a training replicate
 
 Prints the weights directory and each trained model's open-loop errors (held-out episodes).
 """
@@ -47,6 +48,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--llm-size", default="base", choices=("base", "large"), help="proxy LLM size")
     p.add_argument("--workers", type=int, default=1,
                    help="processes for the collections (stage 0, DAgger) and stage 3 (default 1)")
+    p.add_argument("--replicate", type=int, default=0, metavar="S",
+                   help="training replicate S > 0: refit the last DAgger round and stage 3 with seed + S "
+                   "beside the recipe's own checkpoints (docs/model.md 'Training replicates'; default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -66,6 +70,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--budget must be a positive integer, got {args.budget}")
     if args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    if args.replicate < 0:
+        raise UsageError(f"--replicate must be >= 0 (0 = the recipe's own training), got {args.replicate}")
     if args.llm is not None and not (args.llm / "config.json").is_file():
         raise UsageError(f"--llm {args.llm}: not a Hugging Face checkpoint folder (no config.json)")
     if args.protocol == "plug":
@@ -88,17 +94,21 @@ def run(args: argparse.Namespace) -> int:
             llm=args.llm,
             llm_size=args.llm_size,
             workers=args.workers,
+            replicate=args.replicate,
         )
-    except (CheckpointError, FileNotFoundError) as err:
+    except (CheckpointError, FileNotFoundError, ValueError) as err:
         raise UsageError(str(err)) from None
     from tokenbench.model.build import build_mllm
 
     tag = build_mllm(profile, "all", llm_path=args.llm, llm_size=args.llm_size).llm_tag
     budget = profile.budget if args.budget is None else args.budget
     print(f"weights: {root}")
-    rows = [("all (before DAgger)", behaviour_cloning_path(root, tag)), ("all", all_token_path(root, tag))]
+    s = args.replicate
+    rows = [("all (before DAgger)", behaviour_cloning_path(root, tag)), ("all", all_token_path(root, tag, s))]
     if args.protocol == "finetune":
-        rows += [(r, adapt_path(root, tag, r, budget)) for r in ids if r != "all"]
+        rows += [(r, adapt_path(root, tag, r, budget, s)) for r in ids if r != "all"]
+    if s:
+        print(f"training replicate {s}: the last DAgger round and stage 3 refitted with seed + {s}")
     print(f"{'model':<28} {'l1':>7} {'ade':>7} {'fde':>7}   (open loop, held-out episodes, metres)")
     for name, ckpt in rows:
         rep = report_path(ckpt)

@@ -121,8 +121,10 @@ def build_mllm(
     protocol: str = "finetune",
     llm_size: str = "base",
     seed: int = 0,
+    replicate: int = 0,
 ) -> DrivingMLLM:
-    """A DrivingMLLM (eval mode; encoder and LLM frozen). See the module docstring."""
+    """A DrivingMLLM (eval mode; encoder and LLM frozen). See the module docstring. `replicate`: which
+    training replicate's checkpoints `weights` are loaded from (0: the recipe's own)."""
     prof = resolve_profile(profile)
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r} (choose {', '.join(PROTOCOLS)})")
@@ -144,5 +146,5 @@ def build_mllm(
     if weights is not None:
         from tokenbench.train.loading import load_weights
 
-        load_weights(model, Path(weights), protocol=protocol)
+        load_weights(model, Path(weights), protocol=protocol, replicate=replicate)
     return model.eval()

@@ -41,8 +41,13 @@ def encoder_path(root: Path) -> Path:
     return Path(root) / "encoder.safetensors"
 
 
-def all_token_path(root: Path, llm_tag: str) -> Path:
-    return Path(root) / llm_tag / "all-token.safetensors"
+def replicate_suffix(replicate: int) -> str:
+    """"" for the recipe's own training, "-replicate<S>" for training replicate S (beside it)."""
+    return f"-replicate{int(replicate)}" if replicate else ""
+
+
+def all_token_path(root: Path, llm_tag: str, replicate: int = 0) -> Path:
+    return Path(root) / llm_tag / f"all-token{replicate_suffix(replicate)}.safetensors"
 
 
 def behaviour_cloning_path(root: Path, llm_tag: str) -> Path:
@@ -54,8 +59,8 @@ def dagger_round_path(root: Path, llm_tag: str, round_: int) -> Path:
     return Path(root) / llm_tag / f"all-token-round{round_}.safetensors"
 
 
-def adapt_path(root: Path, llm_tag: str, reducer: str, budget: int) -> Path:
-    return Path(root) / llm_tag / "adapt" / f"{reducer}@{budget}.safetensors"
+def adapt_path(root: Path, llm_tag: str, reducer: str, budget: int, replicate: int = 0) -> Path:
+    return Path(root) / llm_tag / "adapt" / f"{reducer}@{budget}{replicate_suffix(replicate)}.safetensors"
 
 
 def report_path(checkpoint: Path) -> Path:

@@ -9,6 +9,7 @@
                reducers whose train_signals include pseudo_labels)
     (all-token with a DAgger round, and adapt: + the batch balancing, when it is not "none")
     (every stage-2 and stage-3 hash: + the waypoint loss's lateral weight, when it is not 1)
+    (all-token, and so adapt, of a training replicate S > 0: + S; the rounds before the last are shared)
 
 So changing the adaptation recipe invalidates stage 3 only, and a stale checkpoint is refused rather
 than silently reused (tokenbench.train.checkpoints.check_hash).
@@ -77,10 +78,22 @@ def behaviour_cloning_hash(model: DrivingMLLM, recipe: Recipe) -> str:
 
 
 def all_token_hash(model: DrivingMLLM, recipe: Recipe) -> str:
-    """The frozen all-token model every reducer builds on (after the last DAgger round, if any)."""
+    """The frozen all-token model every reducer builds on (after the last DAgger round, if any); for a
+    training replicate S > 0 the recipe's own hash + S (its last round refitted with seed + S)."""
     if not uses_dagger(recipe):
+        check_replicable(recipe)
         return behaviour_cloning_hash(model, recipe)
-    return dagger_round_hash(model, recipe, recipe.dagger.rounds)
+    own = dagger_round_hash(model, recipe, recipe.dagger.rounds)
+    return own if not recipe.replicate else config_hash({"replicate_of": own, "replicate": recipe.replicate})
+
+
+def check_replicable(recipe: Recipe) -> None:
+    """A replicate refits the last DAgger round from the round before it; without DAgger there is none."""
+    if recipe.replicate and not uses_dagger(recipe):
+        raise ValueError(
+            f"training replicate {recipe.replicate}: a replicate refits the last DAgger round, and this "
+            "recipe has no DAgger round (dagger.episodes = 0)"
+        )
 
 
 def dagger_round_hash(model: DrivingMLLM, recipe: Recipe, round_: int) -> str:

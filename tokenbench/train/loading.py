@@ -4,6 +4,8 @@ protocol "finetune": encoder + all-token LLM, then the reducer's stage-3 checkpo
                   the reducer's parameters); for `all` the all-token model is the reducer's model.
 protocol "plug":  encoder + the all-token model (LLM, projector, head) with a training-free reducer
                   plugged in, no adaptation. A learned reducer cannot be plugged (it has no weights).
+replicate S > 0:  training replicate S's all-token model and stage-3 checkpoints instead of the recipe's
+                  own (docs/model.md "Training replicates"); the encoder is shared.
 """
 
 from __future__ import annotations
@@ -24,16 +26,19 @@ from .hashes import adapt_hash, all_token_hash, encoder_hash
 from .recipe import Recipe
 
 
-def _missing(path: Path, what: str, model: DrivingMLLM, root: Path) -> CheckpointError:
+def _missing(path: Path, what: str, model: DrivingMLLM, root: Path, replicate: int = 0) -> CheckpointError:
     red = model.reducer
+    rep = f" --replicate {replicate}" if replicate else ""
     return CheckpointError(
         f"no {what} checkpoint at {path}; train it with `tokenbench train --profile {model.profile.name} "
-        f"--reducers {red.id} --budget {red.budget} --out {root}`"
+        f"--reducers {red.id} --budget {red.budget}{rep} --out {root}`"
     )
 
 
-def load_weights(model: DrivingMLLM, root: Path, protocol: str = "finetune") -> DrivingMLLM:
-    recipe = Recipe.for_profile(model.profile)
+def load_weights(
+    model: DrivingMLLM, root: Path, protocol: str = "finetune", replicate: int = 0
+) -> DrivingMLLM:
+    recipe = Recipe.for_profile(model.profile).for_replicate(replicate)
     root = Path(root)
     enc = encoder_path(root)
     if not enc.exists():
@@ -41,9 +46,9 @@ def load_weights(model: DrivingMLLM, root: Path, protocol: str = "finetune") -> 
     tensors, _ = load_checkpoint(enc, encoder_hash(model.profile, recipe))
     load_prefixed(model.encoder, tensors, "encoder", enc)
 
-    base = all_token_path(root, model.llm_tag)
+    base = all_token_path(root, model.llm_tag, replicate)
     if not base.exists():
-        raise _missing(base, "all-token model", model, root)
+        raise _missing(base, "all-token model", model, root, replicate)
     tensors, _ = load_checkpoint(base, all_token_hash(model, recipe))
     if model.llm_choice.is_proxy:
         load_prefixed(model.llm, tensors, "llm", base)
@@ -60,9 +65,9 @@ def load_weights(model: DrivingMLLM, root: Path, protocol: str = "finetune") -> 
         return model
     if not red.keeps_count:  # the identity reducer: its model is the all-token model
         return model
-    path = adapt_path(root, model.llm_tag, red.id, red.budget)
+    path = adapt_path(root, model.llm_tag, red.id, red.budget, replicate)
     if not path.exists():
-        raise _missing(path, f"adapted {red.id}@{red.budget}", model, root)
+        raise _missing(path, f"adapted {red.id}@{red.budget}", model, root, replicate)
     tensors, _ = load_checkpoint(path, adapt_hash(model, recipe))
     load_prefixed(model.projector, tensors, "projector", path)
     load_prefixed(model.head, tensors, "head", path)

@@ -13,6 +13,10 @@
     stage 3  adapt       per reducer: projector + head + reducer -> <llm>/adapt/<id>@<budget>.safetensors
                          (on the samples the all-token model last trained on: expert + DAgger)
 
+A training replicate S > 0 (`replicate`, docs/model.md "Training replicates") refits the last DAgger round
+and stage 3 with seed + S beside these (<llm>/all-token-replicate<S>.safetensors, adapt/<id>@<budget>-
+replicate<S>.safetensors); everything before the last round, the data included, is the recipe's own.
+
 Resumable at stage granularity: a stage whose checkpoint exists with the current config hash is skipped
 (never retrained, never overwritten); one with another hash is refused (CheckpointError). Encoder features
 and pseudo-labels are cached under <data>/cache/, keyed by the hash of what produced them. Stage 3 can
@@ -73,6 +77,7 @@ from .hashes import (
     adapt_hash,
     all_token_hash,
     behaviour_cloning_hash,
+    check_replicable,
     dagger_round_hash,
     encoder_hash,
     needs_pseudo_labels,
@@ -205,10 +210,12 @@ class Trainer:
         llm_size: str,
         progress: bool,
         workers: int = 1,
+        replicate: int = 0,
     ) -> None:
         self.profile, self.root, self.data, self.progress = profile, root, data, progress
         self.llm, self.llm_size, self.workers = llm, llm_size, workers
-        self.recipe = Recipe.for_profile(profile)
+        self.recipe = Recipe.for_profile(profile).for_replicate(replicate)
+        check_replicable(self.recipe)
         self.base = build_mllm(profile, "all", llm_path=llm, llm_size=llm_size, seed=self.recipe.seed)
         # the samples the frozen all-token model last trained on; stage 3 and its pseudo-labels use them
         self.adapt_split = "train+dagger" if uses_dagger(self.recipe) else "train"
@@ -223,7 +230,8 @@ class Trainer:
         return encoder_path(self.root), encoder_hash(self.profile, self.recipe)
 
     def all_token_ckpt(self) -> tuple[Path, str]:
-        return all_token_path(self.root, self.base.llm_tag), all_token_hash(self.base, self.recipe)
+        path = all_token_path(self.root, self.base.llm_tag, self.recipe.replicate)
+        return path, all_token_hash(self.base, self.recipe)
 
     def behaviour_cloning_ckpt(self) -> tuple[Path, str]:
         if not uses_dagger(self.recipe):
@@ -243,7 +251,8 @@ class Trainer:
 
     def adapt_ckpt(self, model: DrivingMLLM) -> tuple[Path, str]:
         red = model.reducer
-        return adapt_path(self.root, self.base.llm_tag, red.id, red.budget), adapt_hash(model, self.recipe)
+        path = adapt_path(self.root, self.base.llm_tag, red.id, red.budget, self.recipe.replicate)
+        return path, adapt_hash(model, self.recipe)
 
     def meta(self, stage: str, chash: str, **extra) -> dict:
         return {
@@ -475,11 +484,12 @@ class Trainer:
         track."""
         return (self.profile, self.root, self.data, self.llm, self.llm_size, round_, track)
 
-    def reinitialise_base(self) -> None:
+    def reinitialise_base(self, seed: int | None = None) -> None:
         """LLM (proxy only), projector and head back to the seed's initial weights (what build_mllm
-        gives before stage 2); the frozen encoder is kept."""
+        gives before stage 2; seed: the recipe's unless given); the frozen encoder is kept."""
         fresh = build_mllm(
-            self.profile, "all", llm_path=self.llm, llm_size=self.llm_size, seed=self.recipe.seed
+            self.profile, "all", llm_path=self.llm, llm_size=self.llm_size,
+            seed=self.recipe.seed if seed is None else seed,
         )
         if self.base.llm_choice.is_proxy:
             self.base.llm.load_state_dict(fresh.llm.state_dict())
@@ -508,24 +518,26 @@ class Trainer:
         label = self.round_label(round_)
         log(f"stage 2: DAgger round{label} on {len(samples)} samples (expert + DAgger); "
             f"learner DS {learner_ds}")
+        last = round_ == self.recipe.dagger.rounds
+        # a training replicate refits the last round only, with its own seed
+        recipe = self.recipe.replicated_fit() if last else self.recipe
+        if self.recipe.replicate and last:
+            label += f" (training replicate {self.recipe.replicate}, seed {recipe.seed})"
         self.load_base(*self.round_ckpt(round_ - 1))  # goes on from the learner
-        if self.recipe.dagger.restart:
-            self.reinitialise_base()
+        if recipe.dagger.restart:
+            self.reinitialise_base(recipe.seed)
         fit = train_all_token(
             self.base,
             self.bank(split),
             samples,
-            self.recipe,
+            recipe,
             self.progress,
-            optim=self.recipe.dagger.optim,
+            optim=recipe.dagger.optim,
             desc=f"stage 2: DAgger round{label}",
-            weights=sample_weights(samples.kinds, self.recipe.balance),
+            weights=sample_weights(samples.kinds, recipe.balance),
         )
-        errors = open_loop_errors(
-            self.base, self.bank("heldout"), self.samples("heldout"), seed=self.recipe.seed
-        )
+        errors = open_loop_errors(self.base, self.bank("heldout"), self.samples("heldout"), seed=recipe.seed)
         report = {"fit": fit.to_dict(), "open_loop": errors, "dagger_learner_ds": learner_ds}
-        last = round_ == self.recipe.dagger.rounds
         if self.recipe.dagger.rounds > 1:
             report["dagger_round"] = round_
         self.save_base(path, chash, "all-token" if last else f"dagger-round{round_}", report)
@@ -571,14 +583,15 @@ class Trainer:
 
     # ---------------------------------------------------------------- stage 3
     def adapt(self, reducer: str, budget: int) -> None:
-        model = with_reducer(self.base, reducer, budget, self.recipe.seed)
+        recipe = self.recipe.replicated_fit()  # the recipe itself unless this is a training replicate
+        model = with_reducer(self.base, reducer, budget, recipe.seed)
         path, chash = self.adapt_ckpt(model)
         if is_finished(path, chash):
             return
         samples = self.adapt_samples()
         labels = self.labels() if needs_pseudo_labels(model.reducer) else None
-        fit = adapt_reducer(model, self.bank(self.adapt_split), samples, self.recipe, labels, self.progress)
-        errors = open_loop_errors(model, self.bank("heldout"), self.samples("heldout"), seed=self.recipe.seed)
+        fit = adapt_reducer(model, self.bank(self.adapt_split), samples, recipe, labels, self.progress)
+        errors = open_loop_errors(model, self.bank("heldout"), self.samples("heldout"), seed=recipe.seed)
         tensors = {
             **prefixed(model.projector, "projector"),
             **prefixed(model.head, "head"),
@@ -628,10 +641,13 @@ def ensure_trained(
     llm_size: str = "base",
     workers: int = 1,
     threads: int | None = None,
+    replicate: int = 0,
 ) -> Path:
     """Train only what `reducers` under `protocol` still need; return the weights directory.
 
     threads: torch threads of this process (None = the recipe's; its 0 = every core).
+    replicate: a training replicate S > 0 (the last DAgger round and stage 3 refitted with seed + S,
+    beside the recipe's own checkpoints, which it trains first if they are missing).
     """
     prof = resolve_profile(profile)
     if protocol not in PROTOCOLS:
@@ -647,7 +663,7 @@ def ensure_trained(
     budget = prof.budget if budget is None else int(budget)
     root = Path(weights_dir) if weights_dir is not None else default_weights_dir(prof)
     data = Path(data_dir) if data_dir is not None else default_data_dir(prof)
-    trainer = Trainer(prof, root, data, llm, llm_size, progress, workers)
+    trainer = Trainer(prof, root, data, llm, llm_size, progress, workers, replicate)
     recipe = trainer.recipe
     n_threads = recipe.threads if threads is None else threads
     with torch_threads(n_threads or os.cpu_count() or 1):
@@ -673,7 +689,7 @@ def ensure_trained(
             # cache features before the workers start
             trainer.bank(trainer.adapt_split), trainer.bank("heldout")
             trainer.release_data()  # the parent and N workers each holding every frame ran out of memory
-            run_workers(prof, todo, budget, root, data, llm, llm_size, workers)
+            run_workers(prof, todo, budget, root, data, llm, llm_size, workers, replicate)
         else:
             for rid in todo:
                 trainer.adapt(rid, budget)
@@ -683,7 +699,7 @@ def ensure_trained(
 
 
 def _worker(args: tuple) -> None:
-    prof, ids, budget, root, data, llm, llm_size = args
+    prof, ids, budget, root, data, llm, llm_size, replicate = args
     ensure_trained(
         prof,
         ids,
@@ -696,11 +712,13 @@ def _worker(args: tuple) -> None:
         llm_size=llm_size,
         workers=1,
         threads=1,
+        replicate=replicate,
     )
 
 
 def run_workers(
-    prof: Profile, todo: list[str], budget: int, root: Path, data: Path, llm, llm_size: str, workers: int
+    prof: Profile, todo: list[str], budget: int, root: Path, data: Path, llm, llm_size: str, workers: int,
+    replicate: int = 0,
 ) -> None:
     """Stage 3 in `workers` processes, one reducer per task (a free worker takes the next one, so the
     slow SToRM variants do not pile up in one process)."""
@@ -709,7 +727,8 @@ def run_workers(
     log(f"stage 3 in {workers} processes: {', '.join(todo)}")
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers) as pool:
-        pool.map(_worker, [(prof, [r], budget, root, data, llm, llm_size) for r in todo], chunksize=1)
+        jobs = [(prof, [r], budget, root, data, llm, llm_size, replicate) for r in todo]
+        pool.map(_worker, jobs, chunksize=1)
         pool.close()  # the workers exit on their own; leaving the block would terminate() them
         pool.join()
 

@@ -117,9 +117,26 @@ class Recipe:
     # torch threads of the single-process stages (1, 2, pseudo-labels); 0 = every core. Stage-3 worker
     # processes (`--workers N`) use one thread each, so N workers never oversubscribe N cores.
     threads: int = 0
+    # A training replicate (docs/model.md "Training replicates"): 0 = the recipe itself; S > 0 refits the
+    # last stage-2 round and stage 3 with seed `seed + S` from the same data and earlier rounds, so that a
+    # reducer's row can be averaged over trainings. Hashed (through the all-token hash) only when S > 0.
+    replicate: int = 0
+
+    def __post_init__(self) -> None:
+        if self.replicate < 0:
+            raise ValueError(f"replicate must be >= 0 (0 = the recipe's own training), got {self.replicate}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def for_replicate(self, replicate: int) -> Recipe:
+        """This recipe as training replicate `replicate` (0: unchanged)."""
+        return dataclasses.replace(self, replicate=int(replicate))
+
+    def replicated_fit(self) -> Recipe:
+        """The recipe the replicated fits (the last stage-2 round, stage 3) run with: seed + replicate.
+        Only for fitting; hashes and the data keys use the recipe itself."""
+        return dataclasses.replace(self, seed=self.seed + self.replicate)
 
     @staticmethod
     def for_profile(profile: Profile) -> Recipe:
