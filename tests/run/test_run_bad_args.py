@@ -16,6 +16,7 @@ BASE = [*SMOKE, "--routes-per-track", "1", "--workers", "0", "--no-plots"]
     (["--budget", "0"], "budget 0 must be a positive number of tokens"),
     (["--tracks", "tiny,medium"], "unknown track 'medium' (choose from tiny, short, long)"),
     (["--runs", "0"], "--runs must be >= 1"),
+    (["--replicates", "0"], "--replicates must be >= 1"),
     (["--routes-per-track", "0"], "--routes-per-track must be >= 1"),
     (["--routes-per-track", "99"], "--routes-per-track 99 exceeds the 16 routes"),
     (["--address", "auto"], "--address only applies to --executor ray"),

@@ -90,3 +90,30 @@ def test_failed_training_is_reported_and_drives_nothing(fake, tmp_path, capsys):
     assert not (out / "cells.jsonl").exists()
     fake.delenv("TOKENBENCH_FAKE_PREPARE_FAIL")
     assert cli("run", *GRID, "--workers", "0", "--out", out, "--no-plots") == 0  # the same command resumes
+
+
+def test_training_replicates_are_a_grid_axis_paired_by_run(fake, tmp_path):
+    """--replicates 2: every cell again for replicate 1 (its own id, the same traffic seeds); replicate 0's
+    cells are the cells of a run without replicates; the report gains the replicates table; a directory
+    of another replicate count is another configuration."""
+    grid = [*SMOKE, "--reducers", "all,random", "--budget", "20", "--tracks", "tiny", "--runs", "2",
+            "--routes-per-track", "2", "--workers", "0", "--no-plots"]
+    two, one = tmp_path / "two", tmp_path / "one"
+    assert cli("run", *grid, "--replicates", "2", "--out", two) == 0
+    rows = read_csv(two / "results.csv")
+    assert len(rows) == 2 * 2 * 2  # (all + random) x 2 runs x 2 replicates, one track
+    assert {(r["replicate"], r["traffic_seed"], r["cell_id"].endswith("/replicate1")) for r in rows} == {
+        ("0", "0", False), ("0", "1", False), ("1", "0", True), ("1", "1", True)}
+    assert cli("run", *grid, "--out", one) == 0
+    plain = read_csv(one / "results.csv")
+    assert {r["replicate"] for r in plain} == {"0"}
+
+    def cells(rs):
+        return sorted((r["cell_id"], r["ds"], r["rc"], r["is"]) for r in rs)
+
+    assert cells(plain) == cells(r for r in rows if r["replicate"] == "0")
+    assert any(a[1] != b[1] for a, b in zip(cells(r for r in rows if r["replicate"] == "1"), cells(plain)))
+    report = (two / "report.md").read_text()
+    assert "## Training replicates" in report and "--replicates 2" in report
+    assert "## Training replicates" not in (one / "report.md").read_text()
+    assert cli("run", *grid, "--replicates", "3", "--out", one) == 2  # another identity: refused

@@ -98,3 +98,26 @@ def test_ray_executor_gives_the_serial_driving_metrics(first_run, ray_instance, 
     on_ray = _closed_loop_again(out, tmp_path / "ray")
     assert cli("run", *ARGS, "--executor", "ray", "--workers", "1", "--out", on_ray) == 0
     assert driving_view(read_csv(on_ray / "results.csv")) == driving_view(read_csv(out / "results.csv"))
+
+
+def test_real_run_trains_and_drives_a_training_replicate(first_run, smoke_home, tmp_path):
+    """--replicates 2 on the real pieces: replicate 1 is trained (its last DAgger round and stage 3,
+    beside the recipe's checkpoints) and driven; replicate 0's cells drive as the first run's did."""
+    from pathlib import Path
+
+    _, out, _ = first_run
+    args = [*SMOKE, "--reducers", "all,random", "--budget", "20", "--tracks", "tiny", "--runs", "1",
+            "--routes-per-track", "1", "--workers", "0", "--no-plots"]
+    rep = tmp_path / "replicates"
+    assert cli("run", *args, "--replicates", "2", "--out", rep) == 0
+    rows = read_csv(rep / "results.csv")
+    assert [(r["reducer"], r["replicate"]) for r in rows] == [("all", "0"), ("all", "1"),
+                                                               ("random", "0"), ("random", "1")]
+    assert all(r["status"] == "ok" for r in rows)
+    first = {r["cell_id"]: r for r in read_csv(out / "results.csv")}
+    for r in rows:
+        if r["replicate"] == "0":
+            assert (r["ds"], r["rc"], r["is"]) == tuple(first[r["cell_id"]][k] for k in ("ds", "rc", "is"))
+    trained = {p.name for p in Path(smoke_home).rglob("*-replicate1.safetensors")}
+    assert trained == {"all-token-replicate1.safetensors", "random@20-replicate1.safetensors"}
+    assert "## Training replicates" in (rep / "report.md").read_text()

@@ -70,3 +70,27 @@ def test_bad_csv_is_a_clear_error(tmp_path, capsys):
     (tmp_path / "results.csv").write_text("cell_id,reducer\nx,y\n")
     assert cli("report", tmp_path) == 2
     assert "columns do not match the results schema" in capsys.readouterr().err
+
+
+def test_replicates_table_is_each_training_and_the_spread_over_them(tmp_path):
+    """A second training replicate of the fixture, every DS 10 points higher: each replicate's mean over
+    its runs, then their mean ± std (std of m and m + 10: 7.1)."""
+    import csv
+
+    rows = read_csv(FIXTURE)
+    shifted = [{**r, "cell_id": r["cell_id"] + "/replicate1", "replicate": "1",
+                "ds": "" if r["ds"] == "" else repr(float(r["ds"]) + 10)} for r in rows]
+    with open(tmp_path / "results.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=[*rows[0].keys(), "replicate"])
+        writer.writeheader()
+        writer.writerows([{**r, "replicate": "0"} for r in rows] + shifted)
+    assert cli("report", tmp_path) == 0
+    text = (tmp_path / "report.md").read_text()
+    table = text.split("## Training replicates")[1].split("\n## ")[0]
+    tome = [float(r["ds"]) for r in rows if r["reducer"] == "tome" and r["budget"] == "120"
+            and r["track"] == "long"]
+    m = statistics.mean(tome)
+    line = next(x for x in table.splitlines() if x.startswith("| `tome` | long |"))
+    spread = statistics.stdev([m, m + 10])
+    assert line == f"| `tome` | long | {m:.1f} | {m + 10:.1f} | {m + 5:.1f} ± {spread:.1f} |"
+    assert "--replicates 2" in text and "2 training replicates" in text

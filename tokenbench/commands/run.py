@@ -3,6 +3,7 @@
     tokenbench run --reducers all --budget 120
     tokenbench run --reducers storm,qformer --budgets 30,60,120,240 --tracks tiny,short,long --runs 3
     tokenbench run --profile smoke --executor ray --address auto
+    tokenbench run --reducers all,random,storm --tracks tiny,short,long --replicates 3   # over 3 trainings
 
 Everything is validated before the output directory is created: a refused run touches nothing.
 """
@@ -38,6 +39,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--routes-per-track", help="drive K routes of each track, evenly spread over its "
                                                "route file, or 'all' (default: per profile)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
+    p.add_argument("--replicates", type=int, default=1,
+                   help="training replicates 0..N-1 of every model: replicate S > 0 refits the last DAgger "
+                        "round and stage 3 with seed + S (trained first if missing; docs/model.md "
+                        "'Training replicates'); the report adds the mean and std over them (default: 1)")
     p.add_argument("--profile", default="default", choices=sorted(PROFILES),
                    help="model geometry (default: default)")
     p.add_argument("--protocol", default="finetune", choices=PROTOCOLS,
@@ -113,6 +118,7 @@ def build(args: argparse.Namespace) -> tuple[Any, Any, Path, dict[tuple[str, int
     validate.check_budgets(budgets, profile)
     runs = defaults.runs if args.runs is None else args.runs
     validate.check_positive("--runs", runs)
+    validate.check_positive("--replicates", args.replicates)
     validate.check_positive("--workers", args.workers, minimum=0)
     validate.check_positive("--max-attempts", args.max_attempts)
     validate.check_positive("--cost-threads", args.cost_threads)
@@ -132,6 +138,7 @@ def build(args: argparse.Namespace) -> tuple[Any, Any, Path, dict[tuple[str, int
         reducers=reducer_ids, budgets=budgets, tracks=tracks, runs=runs, seed=args.seed, profile=profile.name,
         protocol=args.protocol, device=args.device, routes_per_track=routes, cost_threads=args.cost_threads,
         evaluator=_evaluator_spec(), total_tokens=profile.total_tokens, keeps_all=keeps_all,
+        replicates=args.replicates,
     )
     from ..run.evaluate import resolve_evaluator_class
 

@@ -73,6 +73,7 @@ def derive_rows(config: RunConfig, run_dir: RunDir, visual_tokens: dict[tuple[st
         values = {k: v for k, v in rec.items() if k not in ("route_results", "traceback")}
         values.update(static)
         values["visual_tokens"] = visual_tokens.get((cell.reducer, cell.budget))
+        values["replicate"] = cell.replicate  # records written before replicates existed lack it
         cost = costs.get(cost_id(cell.reducer, cell.budget))
         if cost is None:
             values["cost_status"] = "missing"

@@ -11,8 +11,10 @@ failing cell (the run goes on), aggregates the routes CARLA-style (`summarize_ro
 worker's provenance. It is the only function the executors call, so local and Ray compute the same.
 
 The real evaluator (`TokenbenchEvaluator`) calls, lazily (imported inside its methods):
-    tokenbench.train.ensure_trained(profile, reducers, protocol, progress=True) -> Path   (driver, once)
-    tokenbench.agent.build_model_policy(reducer, budget, profile=, protocol=, weights=, device=, seed=)
+    tokenbench.train.ensure_trained(profile, reducers, protocol, progress=True, replicate=) -> Path
+        (driver, once per budget and training replicate)
+    tokenbench.agent.build_model_policy(reducer, budget, profile=, protocol=, weights=, device=, seed=,
+        replicate=)
     tokenbench.sim.tracks.load_track(name) -> list[Route]
     tokenbench.sim.episode.run_track(track, policy, seed=, route_ids=, progress=False) -> list[RouteResult]
     tokenbench.metrics.summarize(list[RouteResult]) -> the cell's DS / RC / IS / infractions per km
@@ -230,12 +232,19 @@ class TokenbenchEvaluator:
 
         self.config = config
         self.runtime = dict(runtime or {})
-        self._policies: OrderedDict[tuple[str, int], Any] = OrderedDict()
+        self._policies: OrderedDict[tuple[str, int, int], Any] = OrderedDict()
         self._route_ids: dict[str, list[Any] | None] = {}
 
     @staticmethod
     def check(config: RunConfig) -> None:
-        """Before the output directory exists: every track has at least --routes-per-track routes."""
+        """Before the output directory exists: every track has at least --routes-per-track routes, and
+        training replicates have a DAgger round to refit."""
+        if config.replicates > 1:
+            from ..profiles import get_profile
+            from ..train.hashes import check_replicable
+            from ..train.recipe import Recipe
+
+            check_replicable(Recipe.for_profile(get_profile(config.profile)).for_replicate(1))
         if config.routes_per_track is None:
             return
         try:
@@ -257,19 +266,20 @@ class TokenbenchEvaluator:
         c = self.config
         paths = []
         reduced = [r for r in c.reducers if not c.keeps_all.get(r)]
-        for budget in c.budgets if reduced else ():
-            paths.append(train.ensure_trained(c.profile, reduced, c.protocol, progress=progress,
-                                              budget=budget))
-        if len(reduced) < len(c.reducers):  # the all-token reference
-            paths.append(train.ensure_trained(c.profile, [r for r in c.reducers if c.keeps_all.get(r)],
-                                              c.protocol, progress=progress))
+        for replicate in range(c.replicates):
+            for budget in c.budgets if reduced else ():
+                paths.append(train.ensure_trained(c.profile, reduced, c.protocol, progress=progress,
+                                                  budget=budget, replicate=replicate))
+            if len(reduced) < len(c.reducers):  # the all-token reference
+                paths.append(train.ensure_trained(c.profile, [r for r in c.reducers if c.keeps_all.get(r)],
+                                                  c.protocol, progress=progress, replicate=replicate))
         # What the shipped weights lack is trained into the user's folder, which also holds a copy of
         # them: that one folder then serves every cell.
         path = next((p for p in paths if not train.is_packaged(p)), paths[-1] if paths else None)
         return {"weights": str(path) if path else "", "weights_hash": files_hash(path)}
 
-    def _policy(self, reducer: str, budget: int) -> Any:
-        key = (reducer, budget)
+    def _policy(self, reducer: str, budget: int, replicate: int = 0) -> Any:
+        key = (reducer, budget, replicate)
         if key in self._policies:
             self._policies.move_to_end(key)
         else:
@@ -278,9 +288,11 @@ class TokenbenchEvaluator:
             from .. import agent
 
             weights = self.runtime.get("weights") or None
+            extra = {"replicate": replicate} if replicate else {}
             self._policies[key] = agent.build_model_policy(
                 reducer, budget, profile=self.config.profile, protocol=self.config.protocol,
                 weights=weights, device=self.config.device, seed=self.config.seed, train_missing=False,
+                **extra,
             )
         return self._policies[key]
 
@@ -304,7 +316,7 @@ class TokenbenchEvaluator:
     def drive(self, cell: Cell) -> list[dict[str, Any]]:
         from ..sim.episode import run_track
 
-        policy = self._policy(cell.reducer, cell.budget)
+        policy = self._policy(cell.reducer, cell.budget, cell.replicate)
         results = run_track(cell.track, policy, seed=cell.traffic_seed, route_ids=self.route_ids(cell.track),
                             progress=False)
         return [r.to_dict() for r in results]

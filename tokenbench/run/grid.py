@@ -2,12 +2,15 @@
 
 A run evaluates every cell of
 
-    reducers x budgets x tracks x runs
+    reducers x budgets x replicates x tracks x runs
 
 in closed loop. Run r of a cell drives the track's routes with traffic seed `seed + r` (SToRM, §IV-A2,
-reports means over three runs). A reducer that keeps every token (`keeps_count = False`, the all-token
-reference) gets one budget only, the profile's total token count T*N: its output does not depend on the
-budget, so a sweep would only repeat the same work.
+reports means over three runs). Replicate S is training replicate S of the weights (0 = the recipe's own
+training; S > 0 its last DAgger round and stage 3 refitted with seed + S, docs/model.md "Training
+replicates"): every replicate drives the same routes with the same traffic, so they pair run by run.
+A reducer that keeps every token (`keeps_count = False`, the all-token reference) gets one budget only,
+the profile's total token count T*N: its output does not depend on the budget, so a sweep would only
+repeat the same work.
 
 `RunConfig.identity()` is everything that changes a cell's numbers (grid, profile, protocol, seeds, device,
 route subset, cost thread count, evaluator); its hash is stored in DIR/config.json, and an output
@@ -83,9 +86,13 @@ class RunConfig:
     total_tokens: int
     # reducer id -> True if it keeps every token (identity reducer); decided once, by the driver
     keeps_all: dict[str, bool] = field(default_factory=dict)
+    # training replicates 0..replicates-1 of every model (1 = the recipe's own weights only)
+    replicates: int = 1
 
     def identity(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
+        if self.replicates == 1:
+            del data["replicates"]  # run directories made before replicates existed keep their hashes
         data["reducers"] = list(self.reducers)
         data["budgets"] = list(self.budgets)
         data["tracks"] = list(self.tracks)
@@ -120,22 +127,25 @@ class RunConfig:
             routes_per_track=None if data["routes_per_track"] is None else int(data["routes_per_track"]),
             cost_threads=int(data["cost_threads"]), evaluator=data["evaluator"],
             total_tokens=int(data["total_tokens"]), keeps_all=dict(data.get("keeps_all", {})),
+            replicates=int(data.get("replicates", 1)),
         )
 
 
 @dataclass(frozen=True, order=True)
 class Cell:
-    """One (reducer, budget, track, run): a closed-loop pass over the track's routes."""
+    """One (reducer, budget, track, run) of one training replicate: a closed-loop pass over the track's
+    routes."""
 
     reducer: str
     budget: int
     track: str
     run: int
     traffic_seed: int
+    replicate: int = 0
 
     @property
     def cell_id(self) -> str:
-        return cell_id(self.reducer, self.budget, self.track, self.run)
+        return cell_id(self.reducer, self.budget, self.track, self.run, self.replicate)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -143,7 +153,8 @@ class Cell:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Cell:
         return cls(reducer=data["reducer"], budget=int(data["budget"]), track=data["track"],
-                   run=int(data["run"]), traffic_seed=int(data["traffic_seed"]))
+                   run=int(data["run"]), traffic_seed=int(data["traffic_seed"]),
+                   replicate=int(data.get("replicate", 0)))
 
 
 def defaults_markdown() -> str:
@@ -155,9 +166,10 @@ def defaults_markdown() -> str:
     return "\n".join(lines) + "\n"
 
 
-def cell_id(reducer: str, budget: int, track: str, run: int) -> str:
-    """Stable, human-readable id, e.g. "storm@120/long/run0" (reducer ids contain no '@' or '/')."""
-    return f"{reducer}@{budget}/{track}/run{run}"
+def cell_id(reducer: str, budget: int, track: str, run: int, replicate: int = 0) -> str:
+    """Stable, human-readable id, e.g. "storm@120/long/run0", "storm@120/long/run0/replicate1" (reducer
+    ids contain no '@' or '/'; replicate 0's ids are those of runs made before replicates existed)."""
+    return f"{reducer}@{budget}/{track}/run{run}" + (f"/replicate{replicate}" if replicate else "")
 
 
 def cost_id(reducer: str, budget: int) -> str:
@@ -172,11 +184,13 @@ def cell_budgets(config: RunConfig, reducer: str) -> tuple[int, ...]:
 
 
 def grid_cells(config: RunConfig) -> list[Cell]:
-    """Every cell, in a fixed order: reducer, budget, track, run (the order of the arguments)."""
+    """Every cell, in a fixed order: reducer, budget, replicate, track, run (one model's cells together,
+    so a worker loads each model once)."""
     return [
-        Cell(reducer=r, budget=b, track=t, run=k, traffic_seed=config.seed + k)
+        Cell(reducer=r, budget=b, track=t, run=k, traffic_seed=config.seed + k, replicate=s)
         for r in config.reducers
         for b in cell_budgets(config, r)
+        for s in range(config.replicates)
         for t in config.tracks
         for k in range(config.runs)
     ]

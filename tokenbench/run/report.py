@@ -5,10 +5,13 @@
     Table III  every reducer at the main budget, mean ± std over runs (paper: tab:token_reduction_comparison)
     Table IV   importance-predictor variants with their GFLOPs (paper: tab:score_predictor_comparison)
     Table V    ACM variants (paper: tab:ACM_variants)
-    plus a budget sweep, infractions per km, failures and provenance.
+    plus a budget sweep, training replicates, infractions per km, failures and provenance.
 
 Statistics: a cell's DS/RC/IS are means over its routes; a table entry is the mean ± sample std over the
-cell's runs (SToRM reports means over three runs). Only cells with status "ok" enter the statistics.
+cell's runs (SToRM reports means over three runs). With several training replicates (`--replicates`) the
+entries pool the runs of every replicate, and the replicates table gives each replicate's mean and the
+mean ± std over replicates (how far a row moves with the training). Only cells with status "ok" enter
+the statistics.
 The paper's numbers sit in their own, labelled columns (see paper_tables.SOURCE).
 """
 
@@ -236,6 +239,26 @@ def table_sweep(df: pd.DataFrame, track: str) -> str:
     return table(["reducer", *[f"DS @ {b}" for b in budgets]], body)
 
 
+def replicate_ids(df: pd.DataFrame) -> list[int]:
+    return sorted(set(int(r) for r in df["replicate"]))
+
+
+def table_replicates(df: pd.DataFrame, budget: int) -> str:
+    """Per reducer and track: DS of each training replicate (mean over its runs), then the mean ± sample
+    std over the replicates' means."""
+    reps = replicate_ids(df)
+    body = []
+    for rid in dict.fromkeys(df["reducer"]):
+        for track in [t for t in TRACKS if t in set(df["track"])]:
+            rows = reducer_rows(df[df["track"] == track], rid, budget)
+            if ok(rows).empty:
+                continue
+            means = [driving(rows[rows["replicate"] == s])["ds"][0] for s in reps]
+            body.append([f"`{rid}`", track, *[fmt(m) for m in means], fmt(*stat(means)[:2])])
+    return table(["reducer", "track", *[f"DS replicate {s}" for s in reps], "mean ± std over replicates"],
+                 body)
+
+
 def table_infractions(df: pd.DataFrame, budget: int, track: str) -> str:
     cols = [f"{k}_per_km" for k in INFRACTION_TYPES]
     shown = [c for c in cols if ok(df)[c].fillna(0).abs().sum() > 0] or cols[:2]
@@ -268,6 +291,8 @@ def reproduce_command(df: pd.DataFrame) -> str:
     routes = sorted(set(int(r) for r in ok(df)["routes"].dropna())) if len(ok(df)) else []
     parts = [f"tokenbench run --reducers {reducers}", f"--budgets {','.join(map(str, budgets))}",
              f"--tracks {tracks}", f"--runs {int(df['run'].max()) + 1}"]
+    if len(replicate_ids(df)) > 1:
+        parts.append(f"--replicates {max(replicate_ids(df)) + 1}")
     if len(routes) == 1:
         parts.append(f"--routes-per-track {routes[0]}")
     parts += [f"--seed {int(df['seed'].iloc[0])}", f"--profile {df['profile'].iloc[0]}",
@@ -289,6 +314,10 @@ def render(df: pd.DataFrame, run_dir: Path, plot_files: dict[str, str], notes: d
            "(this run has no `long` track, the stand-in for the paper's default LangAuto-Long). ")
         + "Each entry is mean ± sample std over runs; a run's DS/RC/IS are means over its routes "
         "(DS, RC in %, IS in [0, 1]).\n",
+        *([f"This run has {len(replicate_ids(df))} training replicates of every model (docs/model.md, "
+           "'Training replicates'): the tables pool the runs of all of them; the table *Training "
+           "replicates* gives each replicate's DS and the std over replicates, the spread that one "
+           "training cannot show.\n"] if len(replicate_ids(df)) > 1 else []),
         f"Columns headed *paper* are the paper's own numbers ({paper.SOURCE}). Our driving proxy is "
         "highway-env with small LLMs, so only orderings and ratios can be compared with them.\n",
         "TFLOPs follow the paper's convention (1 multiply-accumulate = 1 FLOP). *TFLOPs (ours)* is our whole "
@@ -309,6 +338,8 @@ def render(df: pd.DataFrame, run_dir: Path, plot_files: dict[str, str], notes: d
     ]
     if len(set(df["budget"]) - {total_tokens(df)}) > 1:
         out += [f"## Budget sweep — DS against budget (track {track})\n", table_sweep(df, track)]
+    if len(replicate_ids(df)) > 1:
+        out += [f"## Training replicates — DS per training (budget {budget})\n", table_replicates(df, budget)]
     out += [f"## Infractions per km (track {track}, budget {budget}; mean over runs)\n",
             table_infractions(df, budget, track)]
     out.append("## Plots\n")

@@ -14,7 +14,8 @@ open (the cell is simply evaluated again). A cell whose latest record has status
 a "failed" one is retried by the next run with the same arguments.
 
 `SCHEMA` is the stable, documented list of columns (name, type, unit, description); docs/run.md renders it
-and a test checks results.csv against it. Columns are only ever added, never renamed or re-typed.
+and a test checks results.csv against it. Columns are only ever added, never renamed or re-typed; a file
+written before a column was added (`ADDED_COLUMNS`) reads with that column's default.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from tokenbench.atomic import atomic_write_text
 
 RUN_FORMAT = "tokenbench-run"
 RUN_FORMAT_VERSION = 1
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: the `replicate` column
 
 
 @dataclass(frozen=True)
@@ -54,13 +55,16 @@ INFRACTION_TYPES: tuple[str, ...] = (
 _C = Column
 SCHEMA: tuple[Column, ...] = (
     # --- what the cell is
-    _C("cell_id", "str", "", "reducer@budget/track/runR, unique per row"),
+    _C("cell_id", "str", "", "reducer@budget/track/runR (+ /replicateS for S > 0), unique per row"),
     _C("reducer", "str", "", "reducer id (reducers.available())"),
     _C("budget", "int", "tokens", "token budget asked of the reducer (T*N for the all-token reference)"),
     _C("visual_tokens", "int", "tokens", "visual tokens the LLM actually receives (reducer.output_count)"),
     _C("track", "str", "", "tokenbench.sim track (tiny/short/long: LangAuto-Tiny/-Short/-Long stand-ins)"),
     _C("run", "int", "", "run index r = 0..runs-1"),
     _C("traffic_seed", "int", "", "traffic seed of this run: seed + r"),
+    _C("replicate", "int", "",
+       "training replicate S of the weights: 0 = the recipe's own training; S > 0 = its last DAgger round "
+       "and stage 3 refitted with seed + S (docs/model.md 'Training replicates')"),
     _C("routes", "int", "", "routes driven in this cell"),
     # --- closed-loop driving (means over the cell's routes, CARLA leaderboard style)
     _C("ds", "float", "%", "driving score: mean over routes of RC x IS"),
@@ -121,6 +125,8 @@ SCHEMA: tuple[Column, ...] = (
     _C("schema_version", "int", "", "version of this schema"),
 )
 COLUMNS: tuple[str, ...] = tuple(c.name for c in SCHEMA)
+# Columns added after schema version 1, with the value a file written before them reads with.
+ADDED_COLUMNS: dict[str, Any] = {"replicate": 0}
 COLUMN_TYPES: dict[str, str] = {c.name: c.type for c in SCHEMA}
 # Columns that describe how expensive a step is rather than how well it drives (they differ run to run).
 COST_COLUMNS: tuple[str, ...] = (
@@ -282,6 +288,7 @@ def read_results_csv(path: Path) -> list[dict[str, Any]]:
         except StopIteration:
             raise SchemaError(f"{path}: empty file (expected a header row)") from None
         check_header(header, str(path))
+        absent = {name: value for name, value in ADDED_COLUMNS.items() if name not in header}
         rows = []
         for number, raw in enumerate(reader, start=2):
             if len(raw) != len(header):
@@ -292,12 +299,12 @@ def read_results_csv(path: Path) -> list[dict[str, Any]]:
                     row[name] = coerce(text, COLUMN_TYPES[name])
                 except ValueError as err:
                     raise SchemaError(f"{path}:{number}: column {name!r}: {err}") from None
-            rows.append(row)
+            rows.append({**row, **absent})
     return rows
 
 
 def check_header(header: list[str], where: str) -> None:
-    missing = [c for c in COLUMNS if c not in header]
+    missing = [c for c in COLUMNS if c not in header and c not in ADDED_COLUMNS]
     extra = [c for c in header if c not in COLUMNS]
     if missing or extra:
         raise SchemaError(
