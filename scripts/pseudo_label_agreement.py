@@ -1,9 +1,14 @@
 """How alike two all-token models' SToRM pseudo-labels are, on the same stage-3 samples.
 
     python scripts/pseudo_label_agreement.py NAME=FILE NAME=FILE [...] [--budget 120] [--frames 6]
+    python scripts/pseudo_label_agreement.py shipped=replicate:0 rep1=replicate:1 [--profile default]
 
 FILE: a cached `<data>/cache/pseudo-labels-*.safetensors` ('labels' [S, T*N], each row a distribution
-over the visual tokens, `tokenbench.train.pseudo_labels`). Per file: how concentrated the labels are
+over the visual tokens, `tokenbench.train.pseudo_labels`). `replicate:S`: the labels that training
+replicate S's all-token model (0: the recipe's own, e.g. the shipped weights; docs/model.md "Training
+replicates") gives the stage-3 samples of the profile's data in $TOKENBENCH_HOME, computed once by the
+trainer itself and cached there (about a minute on the default profile); the model must be trained.
+Per file: how concentrated the labels are
 (the mass of the `budget` largest per sample, against budget / (T*N) for uniform labels; the mean
 entropy against log(T*N)) and the mass per frame (oldest first). Per pair: the median over samples of
 the Spearman correlation of the two label rows and the mean overlap of their top-`budget` sets (the
@@ -46,18 +51,46 @@ def top_overlap(a: Tensor, b: Tensor, budget: int) -> Tensor:
     return (keep_a & keep_b).sum(1).double() / budget
 
 
+def replicate_labels(profile: str, replicate: int) -> Tensor:
+    """Pseudo-labels [S, T*N] of training replicate `replicate`'s all-token model on the stage-3 samples
+    (`Trainer.labels`: the samples and the cache stage 3 itself uses). Refuses an untrained model."""
+    from tokenbench.train import pipeline
+
+    prof = pipeline.resolve_profile(profile)
+    root = pipeline.default_weights_dir(prof)
+    trainer = pipeline.Trainer(prof, root, pipeline.default_data_dir(prof), None, "base", True,
+                               replicate=replicate)
+    if pipeline.is_packaged(root) and not pipeline.is_finished(*trainer.all_token_ckpt()):
+        trainer.root = pipeline.home() / prof.name  # a replicate is trained beside a copy of the shipped
+    checkpoints = (("encoder", trainer.encoder_ckpt()), ("all-token model", trainer.all_token_ckpt()))
+    for what, (path, chash) in checkpoints:
+        if not pipeline.is_finished(path, chash):
+            raise SystemExit(f"replicate:{replicate}: no trained {what} at {path}; train it first: "
+                             f"tokenbench train --profile {prof.name} --reducers all --replicate {replicate}")
+    trainer.encoder()  # loads (finished checkpoints are never retrained)
+    trainer.all_token()
+    return trainer.labels()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("files", nargs="+", metavar="NAME=FILE")
     ap.add_argument("--budget", type=int, default=120)
     ap.add_argument("--frames", type=int, default=6, help="T: frames per sample (default profile: 6)")
+    ap.add_argument("--profile", default="default", help="profile of replicate:S sources (default: default)")
     args = ap.parse_args(argv)
     labels = {}
     for item in args.files:
-        name, sep, path = item.partition("=")
+        name, sep, source = item.partition("=")
         if not sep:
-            raise SystemExit(f"{item!r}: expected NAME=FILE")
-        labels[name] = load_file(path)["labels"]
+            raise SystemExit(f"{item!r}: expected NAME=FILE or NAME=replicate:S")
+        kind, colon, replicate = source.partition(":")
+        if kind == "replicate" and colon:
+            if not replicate.isdigit():
+                raise SystemExit(f"{item!r}: replicate:S takes S >= 0, got {replicate!r}")
+            labels[name] = replicate_labels(args.profile, int(replicate))
+        else:
+            labels[name] = load_file(source)["labels"]
     shapes = {tuple(v.shape) for v in labels.values()}
     if len(shapes) != 1:
         raise SystemExit(f"the files hold different sample sets: shapes {sorted(shapes)}")

@@ -12,6 +12,7 @@ import os
 import shutil
 
 import pytest
+import torch
 from runhelpers import SMOKE, cli, driving_view, read_csv
 
 ARGS = [*SMOKE, "--reducers", "all,random,storm", "--budget", "20", "--tracks", "tiny", "--runs", "1",
@@ -121,3 +122,31 @@ def test_real_run_trains_and_drives_a_training_replicate(first_run, smoke_home, 
     trained = {p.name for p in Path(smoke_home).rglob("*-replicate1.safetensors")}
     assert trained == {"all-token-replicate1.safetensors", "random@20-replicate1.safetensors"}
     assert "## Training replicates" in (rep / "report.md").read_text()
+
+
+def test_pseudo_label_agreement_reads_a_training_replicates_labels(first_run, smoke_home, load_script,
+                                                                   monkeypatch, capsys):
+    """scripts/pseudo_label_agreement.py NAME=replicate:S: the labels stage 3 trains SToRM on (the trainer's
+    own cache), per replicate; an untrained replicate is refused with the command that trains it."""
+    from pathlib import Path
+
+    from tokenbench import train
+
+    monkeypatch.setenv("TOKENBENCH_HOME", smoke_home)
+    train.ensure_trained("smoke", ["all"], progress=False, replicate=1)  # a no-op after the test above
+    module = load_script("pseudo_label_agreement")
+    own, rep1 = module.replicate_labels("smoke", 0), module.replicate_labels("smoke", 1)
+    assert own.shape == rep1.shape and own.ndim == 2
+    assert torch.allclose(own.sum(1), torch.ones(len(own)), atol=1e-4)
+    assert not torch.equal(own, rep1)  # another last fit, other labels
+    cached = list((Path(smoke_home) / "data" / "smoke" / "cache").glob("pseudo-labels-*.safetensors"))
+    assert len(cached) >= 2
+    assert torch.equal(module.replicate_labels("smoke", 1), rep1)  # read back from the cache
+    frames = own.shape[1] // 100
+    assert module.main(["own=replicate:0", "rep1=replicate:1", "--profile", "smoke", "--budget", "20",
+                        "--frames", str(frames)]) == 0
+    assert "spearman_median" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--replicate 7"):
+        module.replicate_labels("smoke", 7)
+    with pytest.raises(SystemExit, match="replicate:S takes S >= 0"):
+        module.main(["x=replicate:-1", "--profile", "smoke"])
