@@ -8,11 +8,11 @@ over the visual tokens, `tokenbench.train.pseudo_labels`). `replicate:S`: the la
 replicate S's all-token model (0: the recipe's own, e.g. the shipped weights; docs/model.md "Training
 replicates") gives the stage-3 samples of the profile's data in $TOKENBENCH_HOME, computed once by the
 trainer itself and cached there (about a minute on the default profile); the model must be trained.
-Per file: how concentrated the labels are
-(the mass of the `budget` largest per sample, against budget / (T*N) for uniform labels; the mean
-entropy against log(T*N)) and the mass per frame (oldest first). Per pair: the median over samples of
-the Spearman correlation of the two label rows and the mean overlap of their top-`budget` sets (the
-tokens a predictor that fits the labels exactly would keep). Files must hold the same samples.
+Per file: how concentrated the labels are (the mass of the `budget` largest per sample, against budget / (T*N)
+for uniform labels; the mean entropy against log(T*N)) and the mass per frame (oldest first). Per pair: the
+median over samples of the Spearman correlation of the two label rows and the mean overlap of their
+top-`budget` sets (the tokens a predictor that fits the labels exactly would keep). Files must hold the same
+samples.
 """
 
 from __future__ import annotations
