@@ -43,7 +43,7 @@ class FakeEvaluator:
             raise ValueError(f"--routes-per-track {config.routes_per_track} exceeds the {ROUTES_PER_TRACK} "
                              "routes of the fake tracks")
 
-    def prepare(self, progress: bool = True) -> dict[str, Any]:
+    def prepare(self, progress: bool = True, workers: int = 1) -> dict[str, Any]:
         if os.environ.get("TOKENBENCH_FAKE_PREPARE_FAIL"):
             raise RuntimeError("fake training failure")
         return {"weights": "", "weights_hash": "fake-weights"}

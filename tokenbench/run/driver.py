@@ -38,6 +38,14 @@ class Execution:
     plots: bool = True
 
 
+def training_workers(execution: Execution) -> int:
+    """Processes for what `prepare` trains, on this machine: the local executor's worker count (the
+    cores the run was given); 1 under Ray, whose actors may live on other machines."""
+    if execution.executor == "local" and execution.workers:
+        return int(execution.workers)
+    return 1
+
+
 def git_info() -> dict[str, Any]:
     """Commit and dirtiness of the checkout tokenbench is imported from ('unknown' outside git)."""
     root = Path(__file__).resolve().parents[2]
@@ -94,7 +102,8 @@ def execute(config: RunConfig, out: Path, execution: Execution,
 
     driver_evaluator = load_evaluator(config)
     try:
-        runtime = driver_evaluator.prepare(progress=execution.progress) or {}
+        runtime = driver_evaluator.prepare(progress=execution.progress,
+                                           workers=training_workers(execution)) or {}
     except (Exception, SystemExit) as err:  # SystemExit: a nested CLI call (training's data collector)
         traceback.print_exc()
         print(f"tokenbench run: preparing the weights failed ({type(err).__name__}: {err}); no cell was "

@@ -11,8 +11,8 @@ failing cell (the run goes on), aggregates the routes CARLA-style (`summarize_ro
 worker's provenance. It is the only function the executors call, so local and Ray compute the same.
 
 The real evaluator (`TokenbenchEvaluator`) calls, lazily (imported inside its methods):
-    tokenbench.train.ensure_trained(profile, reducers, protocol, progress=True, replicate=) -> Path
-        (driver, once per budget and training replicate)
+    tokenbench.train.ensure_trained(profile, reducers, protocol, progress=, workers=, budget=, replicate=)
+        -> Path (driver, once per budget and training replicate)
     tokenbench.agent.build_model_policy(reducer, budget, profile=, protocol=, weights=, device=, seed=,
         replicate=)
     tokenbench.sim.tracks.load_track(name) -> list[Route]
@@ -258,21 +258,23 @@ class TokenbenchEvaluator:
                 raise ValueError(f"--routes-per-track {config.routes_per_track} exceeds the {n} routes of "
                                  f"track {track!r}")
 
-    def prepare(self, progress: bool = True) -> dict[str, Any]:
+    def prepare(self, progress: bool = True, workers: int = 1) -> dict[str, Any]:
         """Driver, once, before any worker starts: train what is missing, for every reducer and budget
-        (tokenbench.train trains a learned reducer per budget; a no-op when the weights exist)."""
+        (tokenbench.train trains a learned reducer per budget; a no-op when the weights exist).
+        workers: processes for the training's collections and stage 3 (`tokenbench train --workers`)."""
         from .. import train
 
         c = self.config
         paths = []
         reduced = [r for r in c.reducers if not c.keeps_all.get(r)]
+        common = {"progress": progress, "workers": max(1, int(workers))}
         for replicate in range(c.replicates):
             for budget in c.budgets if reduced else ():
-                paths.append(train.ensure_trained(c.profile, reduced, c.protocol, progress=progress,
-                                                  budget=budget, replicate=replicate))
+                paths.append(train.ensure_trained(c.profile, reduced, c.protocol, budget=budget,
+                                                  replicate=replicate, **common))
             if len(reduced) < len(c.reducers):  # the all-token reference
                 paths.append(train.ensure_trained(c.profile, [r for r in c.reducers if c.keeps_all.get(r)],
-                                                  c.protocol, progress=progress, replicate=replicate))
+                                                  c.protocol, replicate=replicate, **common))
         # What the shipped weights lack is trained into the user's folder, which also holds a copy of
         # them: that one folder then serves every cell.
         path = next((p for p in paths if not train.is_packaged(p)), paths[-1] if paths else None)
