@@ -65,11 +65,10 @@ def build_policy(args: argparse.Namespace):
     if protocol is None:  # whatever tokenbench.agent calls its default protocol
         default = inspect.signature(build_model_policy).parameters.get("protocol")
         protocol = default.default if default is not None else None
-    extra = {"replicate": args.replicate} if args.replicate else {}
     try:
         policy = build_model_policy(reducer=args.reducer, budget=args.budget, profile=args.profile,
                                     protocol=protocol, weights=args.weights, llm=args.llm, device=args.device,
-                                    seed=args.seed, **extra)
+                                    seed=args.seed, replicate=args.replicate)
     except (ValueError, FileNotFoundError) as err:
         raise UsageError(f"cannot build the model agent: {err}") from err
     config = {"agent": "model", "reducer": args.reducer, "budget": args.budget, "profile": args.profile,

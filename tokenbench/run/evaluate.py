@@ -290,11 +290,10 @@ class TokenbenchEvaluator:
             from .. import agent
 
             weights = self.runtime.get("weights") or None
-            extra = {"replicate": replicate} if replicate else {}
             self._policies[key] = agent.build_model_policy(
                 reducer, budget, profile=self.config.profile, protocol=self.config.protocol,
                 weights=weights, device=self.config.device, seed=self.config.seed, train_missing=False,
-                **extra,
+                replicate=replicate,
             )
         return self._policies[key]
 
