@@ -12,6 +12,7 @@ Knobs (environment variables, forwarded to Ray actors by the executor):
                                 at such a cell os._exit()s its worker (a marker file in the dir remembers it)
     TOKENBENCH_FAKE_FAIL        comma list of cell ids whose evaluation raises RuntimeError
     TOKENBENCH_FAKE_PREPARE_FAIL  if set, `prepare` (training) raises RuntimeError
+    TOKENBENCH_FAKE_PREPARE_LOG   file to which `prepare` appends one line: the ids of the cells it was given
     TOKENBENCH_FAKE_PIDS        directory where each cell writes "<pid>" of its worker before it sleeps
     TOKENBENCH_FAKE_HANG_AFTER  N: once N cells are in TOKENBENCH_FAKE_LOG, every further cell sleeps 300 s
 """
@@ -43,9 +44,13 @@ class FakeEvaluator:
             raise ValueError(f"--routes-per-track {config.routes_per_track} exceeds the {ROUTES_PER_TRACK} "
                              "routes of the fake tracks")
 
-    def prepare(self, progress: bool = True, workers: int = 1) -> dict[str, Any]:
+    def prepare(self, progress: bool = True, workers: int = 1, cells: list[Any] | None = None
+                ) -> dict[str, Any]:
         if os.environ.get("TOKENBENCH_FAKE_PREPARE_FAIL"):
             raise RuntimeError("fake training failure")
+        if os.environ.get("TOKENBENCH_FAKE_PREPARE_LOG"):  # the cells the driver asked weights for
+            with open(os.environ["TOKENBENCH_FAKE_PREPARE_LOG"], "a") as fh:
+                fh.write(" ".join(c.cell_id for c in cells or []) + "\n")
         return {"weights": "", "weights_hash": "fake-weights"}
 
     def drive(self, cell: Any) -> list[dict[str, Any]]:

@@ -4,6 +4,7 @@
     tokenbench run --reducers storm,qformer --budgets 30,60,120,240 --tracks tiny,short,long --runs 3
     tokenbench run --profile smoke --executor ray --address auto
     tokenbench run --reducers all,random,storm --tracks tiny,short,long --replicates 3   # over 3 trainings
+    tokenbench run ... --replicates 4 --grow --out DIR   # DIR's finished 3-replicate run, one more replicate
 
 Everything is validated before the output directory is created: a refused run touches nothing.
 """
@@ -63,6 +64,10 @@ def register(subparsers: Any) -> None:
                    help="attempts per cell when its worker dies mid-cell (default: 3)")
     p.add_argument("--cost-threads", type=int, default=1,
                    help="torch threads of the cost measurement (default: 1; see docs/run.md)")
+    p.add_argument("--grow", action="store_true",
+                   help="--out holds a finished or partial run of a smaller grid (fewer reducers, budgets, "
+                        "tracks, runs or replicates, all else equal): keep its cells and run only the new "
+                        "ones (docs/run.md 'Growing a run')")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots (report.md is still written)")
     p.set_defaults(func=main)
@@ -165,5 +170,6 @@ def main(args: argparse.Namespace) -> int:
     from ..run.rundir import check_run_dir
 
     config, execution, out, visual_tokens = build(args)
-    check_run_dir(out, config)  # read-only: refuses another configuration's directory before any write
-    return execute(config, out, execution, visual_tokens)
+    # read-only: refuses another configuration's directory before any write
+    mode = check_run_dir(out, config, grow=args.grow)
+    return execute(config, out, execution, visual_tokens, grow=mode == "grow")

@@ -1,7 +1,9 @@
 """The run itself, in the driver process: prepare, cost phase, closed-loop phase, derived files, report.
 
     1. create DIR (config.json) -- the command has already validated everything and checked DIR
-    2. prepare: train or load the weights (evaluator.prepare, once, in the driver)
+       (on --grow, config.json takes the larger grid; the finished cells stay as they are)
+    2. prepare: train or load the weights the cells still to drive need (evaluator.prepare, once, in the
+       driver)
     3. cost phase: every (reducer, budget) not yet measured, here, one process, --cost-threads threads,
        before any worker exists -- so no timing is ever taken while parallel workers compete for the cores
     4. closed-loop phase: every cell without an "ok" record, on the chosen executor; each finished cell is
@@ -19,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from .evaluate import load_evaluator, measure_cell_cost
-from .grid import RunConfig, cost_id
+from .grid import Cell, RunConfig, cost_id
 from .results import SCHEMA_VERSION, latest_by_key, make_row, write_results
 from .rundir import RunDir, create_run_dir
 
@@ -92,18 +94,27 @@ def derive_rows(config: RunConfig, run_dir: RunDir, visual_tokens: dict[tuple[st
     return rows
 
 
+def pending_cells(config: RunConfig, run_dir: RunDir) -> list[Cell]:
+    """The grid's cells without an "ok" record, in grid order."""
+    done = {cid for cid, rec in latest_by_key(run_dir.cells_log.read(), "cell_id").items()
+            if rec.get("status") == "ok"}
+    return [c for c in config.cells() if c.cell_id not in done]
+
+
 def execute(config: RunConfig, out: Path, execution: Execution,
-            visual_tokens: dict[tuple[str, int], int]) -> int:
-    """Run (or resume) the grid into `out`. Returns 0 if every cell, cost and the report succeeded, else 1."""
-    run_dir = create_run_dir(out, config, asdict(execution))
+            visual_tokens: dict[tuple[str, int], int], grow: bool = False) -> int:
+    """Run (or resume, or with `grow` extend) the grid into `out`. Returns 0 if every cell, cost and the
+    report succeeded, else 1."""
+    run_dir = create_run_dir(out, config, asdict(execution), grow=grow)
     say = print if execution.progress else (lambda *a, **k: None)
     say(f"tokenbench run: {len(config.cells())} cells -> {run_dir.root} (config {config.config_hash()})",
         file=sys.stderr)
 
+    cells = pending_cells(config, run_dir)
     driver_evaluator = load_evaluator(config)
     try:
-        runtime = driver_evaluator.prepare(progress=execution.progress,
-                                           workers=training_workers(execution)) or {}
+        runtime = driver_evaluator.prepare(progress=execution.progress, workers=training_workers(execution),
+                                           cells=cells) or {}
     except (Exception, SystemExit) as err:  # SystemExit: a nested CLI call (training's data collector)
         traceback.print_exc()
         print(f"tokenbench run: preparing the weights failed ({type(err).__name__}: {err}); no cell was "
@@ -124,10 +135,7 @@ def execute(config: RunConfig, out: Path, execution: Execution,
     del driver_evaluator  # the workers load their own copies
 
     # --- closed-loop phase
-    done = {cid for cid, rec in latest_by_key(run_dir.cells_log.read(), "cell_id").items()
-            if rec.get("status") == "ok"}
-    cells = [c for c in config.cells() if c.cell_id not in done]
-    bar = _progress(len(config.cells()), len(done), "cells", execution.progress)
+    bar = _progress(len(config.cells()), len(config.cells()) - len(cells), "cells", execution.progress)
 
     def on_record(record: dict[str, Any]) -> None:
         record.update(provenance)

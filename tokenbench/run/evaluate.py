@@ -12,7 +12,7 @@ worker's provenance. It is the only function the executors call, so local and Ra
 
 The real evaluator (`TokenbenchEvaluator`) calls, lazily (imported inside its methods):
     tokenbench.train.ensure_trained(profile, reducers, protocol, progress=, workers=, budget=, replicate=)
-        -> Path (driver, once per budget and training replicate)
+        -> Path (driver, once per budget and training replicate with cells to drive)
     tokenbench.agent.build_model_policy(reducer, budget, profile=, protocol=, weights=, device=, seed=,
         replicate=)
     tokenbench.sim.tracks.load_track(name) -> list[Route]
@@ -258,23 +258,34 @@ class TokenbenchEvaluator:
                 raise ValueError(f"--routes-per-track {config.routes_per_track} exceeds the {n} routes of "
                                  f"track {track!r}")
 
-    def prepare(self, progress: bool = True, workers: int = 1) -> dict[str, Any]:
-        """Driver, once, before any worker starts: train what is missing, for every reducer and budget
-        (tokenbench.train trains a learned reducer per budget; a no-op when the weights exist).
+    def prepare(self, progress: bool = True, workers: int = 1, cells: list[Cell] | None = None
+                ) -> dict[str, Any]:
+        """Driver, once, before any worker starts: train what is missing (tokenbench.train trains a learned
+        reducer per budget; a no-op when the weights exist). The recipe's own weights (replicate 0) are
+        ensured for every reducer and budget (the kept-token picture drives them); a training replicate
+        S > 0 only for the reducers and budgets with a cell of S still to drive (`cells`, None = every
+        cell), so resuming or growing a run never retrains a replicate whose cells are all done.
         workers: processes for the training's collections and stage 3 (`tokenbench train --workers`)."""
         from .. import train
 
         c = self.config
         paths = []
-        reduced = [r for r in c.reducers if not c.keeps_all.get(r)]
+        todo = {(cell.reducer, cell.budget, cell.replicate)
+                for cell in (c.cells() if cells is None else cells)}
         common = {"progress": progress, "workers": max(1, int(workers))}
         for replicate in range(c.replicates):
-            for budget in c.budgets if reduced else ():
-                paths.append(train.ensure_trained(c.profile, reduced, c.protocol, budget=budget,
-                                                  replicate=replicate, **common))
-            if len(reduced) < len(c.reducers):  # the all-token reference
-                paths.append(train.ensure_trained(c.profile, [r for r in c.reducers if c.keeps_all.get(r)],
-                                                  c.protocol, replicate=replicate, **common))
+            def needed(reducer: str, budget: int, replicate: int = replicate) -> bool:
+                return replicate == 0 or (reducer, budget, replicate) in todo
+
+            for budget in c.budgets:
+                reduced = [r for r in c.reducers if not c.keeps_all.get(r) and needed(r, budget)]
+                if reduced:
+                    paths.append(train.ensure_trained(c.profile, reduced, c.protocol, budget=budget,
+                                                      replicate=replicate, **common))
+            keeps_all = [r for r in c.reducers if c.keeps_all.get(r) and needed(r, c.total_tokens)]
+            if keeps_all:  # the all-token reference
+                paths.append(train.ensure_trained(c.profile, keeps_all, c.protocol, replicate=replicate,
+                                                  **common))
         # What the shipped weights lack is trained into the user's folder, which also holds a copy of
         # them: that one folder then serves every cell.
         path = next((p for p in paths if not train.is_packaged(p)), paths[-1] if paths else None)

@@ -207,6 +207,39 @@ def identity_diff(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
     return [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in keys if old.get(k) != new.get(k)]
 
 
+# Axes a finished run can grow along (`tokenbench run --grow`): a cell's numbers depend on its own
+# (reducer, budget, replicate, track, run) and the rest of the identity, never on how many other cells
+# the grid has, so every cell of the smaller grid is a cell of the larger one, with the same numbers.
+GROWABLE_LISTS = ("reducers", "budgets", "tracks")
+GROWABLE_COUNTS = ("runs", "replicates")
+
+
+def growth_problems(old: dict[str, Any], new: dict[str, Any]) -> list[str]:
+    """Why the grid of identity `new` does not contain the grid of identity `old` ([] = it does).
+
+    `new` may add reducers, budgets, tracks, runs and training replicates; everything else (profile,
+    protocol, seed, device, route subset, cost threads, evaluator, total tokens, and whether a kept
+    reducer keeps every token) must be equal, since it changes the numbers of the cells already done.
+    """
+    old = {"replicates": 1, **old}  # identities with one replicate omit the key
+    new = {"replicates": 1, **new}
+    problems = []
+    for key in GROWABLE_LISTS:
+        dropped = [v for v in old.get(key, []) if v not in new.get(key, [])]
+        if dropped:
+            problems.append(f"{key}: {dropped!r} would be dropped")
+    for key in GROWABLE_COUNTS:
+        if int(new.get(key, 0)) < int(old.get(key, 0)):
+            problems.append(f"{key}: {old.get(key)!r} -> {new.get(key)!r} (a grid can only grow)")
+    old_keeps, new_keeps = old.get("keeps_all", {}), new.get("keeps_all", {})
+    changed = sorted(r for r in old_keeps if r in new_keeps and old_keeps[r] != new_keeps[r])
+    if changed:
+        problems.append(f"keeps_all: changed for {changed!r}")
+    fixed = (set(old) | set(new)) - set(GROWABLE_LISTS) - set(GROWABLE_COUNTS) - {"keeps_all"}
+    problems += identity_diff({k: old.get(k) for k in fixed}, {k: new.get(k) for k in fixed})
+    return problems
+
+
 def parse_int_list(text: str, what: str) -> tuple[int, ...]:
     """"30,60,120" -> (30, 60, 120); raises ValueError naming `what` and the bad item."""
     items = [s.strip() for s in str(text).split(",")]
