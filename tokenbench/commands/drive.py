@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import inspect
 from pathlib import Path
 
 from ..errors import UsageError
+from ..run.grid import PROTOCOLS
 
 BASELINES = ("expert", "straight", "brake", "expert-visible")
 
@@ -30,9 +30,9 @@ def register(subparsers) -> None:
     m.add_argument("--reducer", default=None, help="visual-token reducer name (implies --agent model)")
     m.add_argument("--budget", type=int, default=120, help="visual tokens after reduction (default 120)")
     m.add_argument("--profile", default="default", help="run profile: smoke, default or paper")
-    m.add_argument("--protocol", default=None,
-                   help="training protocol of the weights (default: tokenbench.agent's default; "
-                        "the agent validates the name)")
+    m.add_argument("--protocol", default="finetune", choices=PROTOCOLS,
+                   help="finetune: the reducer trained with the model (stage 3); plug: plugged into the "
+                        "all-token model (default: finetune, as tokenbench run)")
     m.add_argument("--weights", type=Path, default=None, help="model weights directory")
     m.add_argument("--llm", default=None, help="LLM: 'base', 'large' or a local checkpoint path")
     m.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -62,9 +62,6 @@ def build_policy(args: argparse.Namespace):
         raise UsageError(f"model agents need tokenbench.agent (build_model_policy), which is not available "
                          f"here ({err})") from err
     protocol = args.protocol
-    if protocol is None:  # whatever tokenbench.agent calls its default protocol
-        default = inspect.signature(build_model_policy).parameters.get("protocol")
-        protocol = default.default if default is not None else None
     try:
         policy = build_model_policy(reducer=args.reducer, budget=args.budget, profile=args.profile,
                                     protocol=protocol, weights=args.weights, llm=args.llm, device=args.device,
