@@ -94,3 +94,45 @@ def test_replicates_table_is_each_training_and_the_spread_over_them(tmp_path):
     spread = statistics.stdev([m, m + 10])
     assert line == f"| `tome` | long | {m:.1f} | {m + 10:.1f} | {m + 5:.1f} ± {spread:.1f} |"
     assert "--replicates 2" in text and "2 training replicates" in text
+
+
+def test_replicate_gaps_are_taken_within_each_training(tmp_path):
+    """Replicate 1 of the fixture: every reduced row 10 DS higher, the all-token row unchanged. The gap to
+    all-token is taken within each replicate (g, then g - 10) and summarized over them (g - 5 ± 7.1); a run
+    with one replicate, or without a keep-every-token row, has no such table."""
+    import csv
+
+    rows = read_csv(FIXTURE)
+
+    def shifted(r):
+        ds = r["ds"] if r["ds"] == "" or r["reducer"] == "all" else repr(float(r["ds"]) + 10)
+        return {**r, "cell_id": r["cell_id"] + "/replicate1", "replicate": "1", "ds": ds}
+
+    def write(path, table_rows):
+        path.mkdir()
+        with open(path / "results.csv", "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=[*rows[0].keys(), "replicate"])
+            writer.writeheader()
+            writer.writerows(table_rows)
+
+    write(tmp_path / "two", [{**r, "replicate": "0"} for r in rows] + [shifted(r) for r in rows])
+    assert cli("report", tmp_path / "two", "--no-plots") == 0
+    text = (tmp_path / "two" / "report.md").read_text()
+    table = text.split("DS below `all` within each training")[1].split("\n## ")[0]
+
+    def mean_ds(reducer, budget):
+        return statistics.mean(float(r["ds"]) for r in rows if r["reducer"] == reducer
+                               and r["budget"] == budget and r["track"] == "long" and r["ds"] != "")
+
+    gap = mean_ds("all", "600") - mean_ds("tome", "120")
+    line = next(x for x in table.splitlines() if x.startswith("| `tome` | long |"))
+    spread = statistics.stdev([gap, gap - 10])
+    assert line == f"| `tome` | long | {gap:.1f} | {gap - 10:.1f} | {gap - 5:.1f} ± {spread:.1f} |"
+    assert not any(x.startswith("| `all` |") for x in table.splitlines())
+
+    write(tmp_path / "one", [{**r, "replicate": "0"} for r in rows])
+    write(tmp_path / "noref", [{**r, "replicate": "0"} for r in rows if r["reducer"] != "all"]
+          + [shifted(r) for r in rows if r["reducer"] != "all"])
+    for name in ("one", "noref"):
+        assert cli("report", tmp_path / name, "--no-plots") == 0
+        assert "within each training" not in (tmp_path / name / "report.md").read_text()

@@ -259,6 +259,35 @@ def table_replicates(df: pd.DataFrame, budget: int) -> str:
                  body)
 
 
+def keep_all_ids(df: pd.DataFrame) -> list[str]:
+    """Reducers evaluated only at the profile's T*N tokens: the keep-every-token references (`all`)."""
+    return [rid for rid in dict.fromkeys(df["reducer"])
+            if set(int(b) for b in df[df["reducer"] == rid]["budget"]) == {total_tokens(df)}]
+
+
+def table_replicate_gaps(df: pd.DataFrame, budget: int) -> str:
+    """Per reduced reducer and track: DS(all-token) - DS(reducer) within each training replicate (both
+    means over that replicate's runs, the same traffic), then the mean ± sample std over replicates: the
+    harness's separation (issue 5's "all-token - random >= 20") read over trainings, not one. '' if the
+    run has no keep-every-token reference."""
+    references = keep_all_ids(df)
+    if not references:
+        return ""
+    ref, reps = references[0], replicate_ids(df)
+    body = []
+    for rid in [r for r in dict.fromkeys(df["reducer"]) if r not in references]:
+        for track in [t for t in TRACKS if t in set(df["track"])]:
+            at_track = df[df["track"] == track]
+            rows, ref_rows = reducer_rows(at_track, rid, budget), reducer_rows(at_track, ref, budget)
+            if ok(rows).empty or ok(ref_rows).empty:
+                continue
+            gaps = [driving(ref_rows[ref_rows["replicate"] == s])["ds"][0]
+                    - driving(rows[rows["replicate"] == s])["ds"][0] for s in reps]
+            body.append([f"`{rid}`", track, *[fmt(g) for g in gaps], fmt(*stat(gaps)[:2])])
+    return table(["reducer", "track", *[f"gap replicate {s}" for s in reps], "mean ± std over replicates"],
+                 body)
+
+
 def table_infractions(df: pd.DataFrame, budget: int, track: str) -> str:
     cols = [f"{k}_per_km" for k in INFRACTION_TYPES]
     shown = [c for c in cols if ok(df)[c].fillna(0).abs().sum() > 0] or cols[:2]
@@ -340,6 +369,10 @@ def render(df: pd.DataFrame, run_dir: Path, plot_files: dict[str, str], notes: d
         out += [f"## Budget sweep — DS against budget (track {track})\n", table_sweep(df, track)]
     if len(replicate_ids(df)) > 1:
         out += [f"## Training replicates — DS per training (budget {budget})\n", table_replicates(df, budget)]
+        gaps = table_replicate_gaps(df, budget)
+        if gaps:
+            out += [f"## Training replicates — DS below `{keep_all_ids(df)[0]}` within each training "
+                    f"(budget {budget})\n", gaps]
     out += [f"## Infractions per km (track {track}, budget {budget}; mean over runs)\n",
             table_infractions(df, budget, track)]
     out.append("## Plots\n")
