@@ -136,3 +136,20 @@ def test_replicate_gaps_are_taken_within_each_training(tmp_path):
     for name in ("one", "noref"):
         assert cli("report", tmp_path / name, "--no-plots") == 0
         assert "within each training" not in (tmp_path / name / "report.md").read_text()
+
+
+def test_reproduce_command_takes_routes_per_track_from_config_json(tmp_path):
+    """Every route ('all') and K routes hash differently: the command names what config.json recorded;
+    without config.json it falls back to the cells' route count."""
+    import json
+    import shutil
+
+    shutil.copy(FIXTURE, tmp_path / "results.csv")
+    routes = {int(r["routes"]) for r in read_csv(FIXTURE) if r["status"] == "ok"}
+    assert len(routes) == 1
+    assert cli("report", tmp_path, "--no-plots") == 0
+    assert f"--routes-per-track {routes.pop()} " in (tmp_path / "report.md").read_text()
+    for recorded, flag in ((None, "--routes-per-track all "), (4, "--routes-per-track 4 ")):
+        (tmp_path / "config.json").write_text(json.dumps({"config": {"routes_per_track": recorded}}))
+        assert cli("report", tmp_path, "--no-plots") == 0
+        assert flag in (tmp_path / "report.md").read_text()

@@ -1,4 +1,7 @@
-"""report.md from a run's results.csv alone (`tokenbench report DIR`), with tables mirroring SToRM's.
+"""report.md from a run's results.csv (`tokenbench report DIR`), with tables mirroring SToRM's.
+
+Everything comes from results.csv; only the reproducing command's --routes-per-track is read from
+DIR/config.json when it is there (the CSV cannot tell "all 16 routes" from "16").
 
     Table I    all-token vs Q-Former vs SToRM: driving and efficiency (paper: tab:main_result)
     Table II   the same per track (paper: tab:langauto_short, plus Table I's Long rows)
@@ -309,8 +312,23 @@ def provenance(df: pd.DataFrame) -> str:
     return table(["field", "value(s)"], body)
 
 
-def reproduce_command(df: pd.DataFrame) -> str:
-    """The `tokenbench run` arguments that produce this CSV's grid (reconstructed from its columns)."""
+def recorded_routes_per_track(run_dir: Path) -> int | str | None:
+    """--routes-per-track as DIR/config.json recorded it ("all" for every route), or None when there is
+    no readable config.json: the CSV's route counts cannot tell "every one of 16 routes" from "16"."""
+    import json
+
+    try:
+        config = json.loads((Path(run_dir) / "config.json").read_text()).get("config", {})
+    except (OSError, ValueError, AttributeError):
+        return None
+    if "routes_per_track" not in config:
+        return None
+    return "all" if config["routes_per_track"] is None else int(config["routes_per_track"])
+
+
+def reproduce_command(df: pd.DataFrame, routes_per_track: int | str | None = None) -> str:
+    """The `tokenbench run` arguments that produce this CSV's grid (reconstructed from its columns;
+    `routes_per_track` as recorded in config.json when known, else from the cells' route counts)."""
     import reducers as reducer_lib
 
     ids = list(dict.fromkeys(df["reducer"]))
@@ -322,7 +340,9 @@ def reproduce_command(df: pd.DataFrame) -> str:
              f"--tracks {tracks}", f"--runs {int(df['run'].max()) + 1}"]
     if len(replicate_ids(df)) > 1:
         parts.append(f"--replicates {max(replicate_ids(df)) + 1}")
-    if len(routes) == 1:
+    if routes_per_track is not None:
+        parts.append(f"--routes-per-track {routes_per_track}")
+    elif len(routes) == 1:
         parts.append(f"--routes-per-track {routes[0]}")
     parts += [f"--seed {int(df['seed'].iloc[0])}", f"--profile {df['profile'].iloc[0]}",
               f"--protocol {df['protocol'].iloc[0]}", f"--device {df['device'].iloc[0]}"]
@@ -332,7 +352,7 @@ def reproduce_command(df: pd.DataFrame) -> str:
 # --------------------------------------------------------------------------------------- the report
 def render(df: pd.DataFrame, run_dir: Path, plot_files: dict[str, str], notes: dict[str, str]) -> str:
     budget, track = main_budget(df), main_track(df)
-    command = reproduce_command(df)
+    command = reproduce_command(df, recorded_routes_per_track(run_dir))
     n_ok, n = int((df["status"] == "ok").sum()), len(df)
     out = [
         "# tokenbench report\n",
