@@ -144,12 +144,15 @@ def test_reproduce_command_takes_routes_per_track_from_config_json(tmp_path):
     import json
     import shutil
 
+    from tokenbench.run.results import RUN_FORMAT
+
     shutil.copy(FIXTURE, tmp_path / "results.csv")
     routes = {int(r["routes"]) for r in read_csv(FIXTURE) if r["status"] == "ok"}
     assert len(routes) == 1
     assert cli("report", tmp_path, "--no-plots") == 0
     assert f"--routes-per-track {routes.pop()} " in (tmp_path / "report.md").read_text()
     for recorded, flag in ((None, "--routes-per-track all "), (4, "--routes-per-track 4 ")):
-        (tmp_path / "config.json").write_text(json.dumps({"config": {"routes_per_track": recorded}}))
+        (tmp_path / "config.json").write_text(json.dumps({"format": RUN_FORMAT,
+                                                          "config": {"routes_per_track": recorded}}))
         assert cli("report", tmp_path, "--no-plots") == 0
         assert flag in (tmp_path / "report.md").read_text()

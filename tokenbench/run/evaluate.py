@@ -273,16 +273,18 @@ class TokenbenchEvaluator:
         todo = {(cell.reducer, cell.budget, cell.replicate)
                 for cell in (c.cells() if cells is None else cells)}
         common = {"progress": progress, "workers": max(1, int(workers))}
-        for replicate in range(c.replicates):
-            def needed(reducer: str, budget: int, replicate: int = replicate) -> bool:
-                return replicate == 0 or (reducer, budget, replicate) in todo
 
+        def needed(reducer: str, budget: int, replicate: int) -> bool:
+            return replicate == 0 or (reducer, budget, replicate) in todo
+
+        for replicate in range(c.replicates):
             for budget in c.budgets:
-                reduced = [r for r in c.reducers if not c.keeps_all.get(r) and needed(r, budget)]
+                reduced = [r for r in c.reducers if not c.keeps_all.get(r) and needed(r, budget, replicate)]
                 if reduced:
                     paths.append(train.ensure_trained(c.profile, reduced, c.protocol, budget=budget,
                                                       replicate=replicate, **common))
-            keeps_all = [r for r in c.reducers if c.keeps_all.get(r) and needed(r, c.total_tokens)]
+            keeps_all = [r for r in c.reducers
+                         if c.keeps_all.get(r) and needed(r, c.total_tokens, replicate)]
             if keeps_all:  # the all-token reference
                 paths.append(train.ensure_trained(c.profile, keeps_all, c.protocol, replicate=replicate,
                                                   **common))

@@ -268,15 +268,12 @@ def keep_all_ids(df: pd.DataFrame) -> list[str]:
             if set(int(b) for b in df[df["reducer"] == rid]["budget"]) == {total_tokens(df)}]
 
 
-def table_replicate_gaps(df: pd.DataFrame, budget: int) -> str:
-    """Per reduced reducer and track: DS(all-token) - DS(reducer) within each training replicate (both
-    means over that replicate's runs, the same traffic), then the mean ± sample std over replicates: the
-    harness's separation (issue 5's "all-token - random >= 20") read over trainings, not one. '' if the
-    run has no keep-every-token reference."""
-    references = keep_all_ids(df)
-    if not references:
-        return ""
-    ref, reps = references[0], replicate_ids(df)
+def table_replicate_gaps(df: pd.DataFrame, budget: int, ref: str) -> str:
+    """Per reducer that is not a keep-every-token reference, and track: DS(ref) - DS(reducer) within each
+    training replicate (both means over that replicate's runs, the same traffic), then the mean ± sample
+    std over replicates: the harness's separation (issue 5's "all-token - random >= 20") read over
+    trainings, not one."""
+    references, reps = keep_all_ids(df), replicate_ids(df)
     body = []
     for rid in [r for r in dict.fromkeys(df["reducer"]) if r not in references]:
         for track in [t for t in TRACKS if t in set(df["track"])]:
@@ -315,11 +312,12 @@ def provenance(df: pd.DataFrame) -> str:
 def recorded_routes_per_track(run_dir: Path) -> int | str | None:
     """--routes-per-track as DIR/config.json recorded it ("all" for every route), or None when there is
     no readable config.json: the CSV's route counts cannot tell "every one of 16 routes" from "16"."""
-    import json
+    from ..errors import UsageError
+    from .rundir import read_run_config
 
     try:
-        config = json.loads((Path(run_dir) / "config.json").read_text()).get("config", {})
-    except (OSError, ValueError, AttributeError):
+        config = read_run_config(run_dir).get("config", {})
+    except UsageError:
         return None
     if "routes_per_track" not in config:
         return None
@@ -389,10 +387,10 @@ def render(df: pd.DataFrame, run_dir: Path, plot_files: dict[str, str], notes: d
         out += [f"## Budget sweep — DS against budget (track {track})\n", table_sweep(df, track)]
     if len(replicate_ids(df)) > 1:
         out += [f"## Training replicates — DS per training (budget {budget})\n", table_replicates(df, budget)]
-        gaps = table_replicate_gaps(df, budget)
-        if gaps:
-            out += [f"## Training replicates — DS below `{keep_all_ids(df)[0]}` within each training "
-                    f"(budget {budget})\n", gaps]
+        references = keep_all_ids(df)
+        if references:
+            out += [f"## Training replicates — DS below `{references[0]}` within each training "
+                    f"(budget {budget})\n", table_replicate_gaps(df, budget, references[0])]
     out += [f"## Infractions per km (track {track}, budget {budget}; mean over runs)\n",
             table_infractions(df, budget, track)]
     out.append("## Plots\n")
