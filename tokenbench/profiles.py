@@ -58,6 +58,11 @@ class Profile:
 
 
 # Recipe overrides per profile (tokenbench.train.recipe.Recipe; `paper` uses its defaults).
+# How a reducer meets the model: "finetune" trains it with the model (stage 3, the fair protocol);
+# "plug" plugs a training-free reducer into the all-token model with no adaptation. Shared by
+# `tokenbench train`, `drive` and `run` (one definition, so their choices cannot drift apart).
+PROTOCOLS: tuple[str, ...] = ("finetune", "plug")
+
 _SMOKE_TRAIN: dict[str, Any] = {
     "data": {"tracks": ["tiny"], "episodes": 3, "heldout_every": 3, "sample_stride": 2},
     "encoder": {"steps": 4, "batch": 8, "warmup": 1},

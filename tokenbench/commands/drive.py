@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import UsageError
-from ..run.grid import PROTOCOLS
+from ..profiles import PROTOCOLS
 
 BASELINES = ("expert", "straight", "brake", "expert-visible")
 

@@ -17,8 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import UsageError
-from ..profiles import PROFILES, get_profile
-from ..run.grid import DEVICES, PROTOCOLS
+from ..profiles import PROFILES, PROTOCOLS, get_profile
+from ..run.grid import DEVICES
 
 
 def register(subparsers: Any) -> None:

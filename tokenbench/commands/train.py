@@ -17,6 +17,7 @@ import json
 from pathlib import Path
 
 from tokenbench.errors import UsageError
+from tokenbench.profiles import PROTOCOLS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -35,7 +36,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--protocol",
         default="finetune",
-        choices=("finetune", "plug"),
+        choices=PROTOCOLS,
         help="finetune: train projector + head (+ reducer) per reducer; plug: training-free reducers "
         "on the all-token model (only the base stages are trained)",
     )

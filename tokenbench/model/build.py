@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 import reducers
-from tokenbench.profiles import Profile, get_profile
+from tokenbench.profiles import PROTOCOLS, Profile, get_profile
 
 from .encoder import DrivingEncoder, EncoderConfig
 from .head import WaypointHead
@@ -31,7 +31,6 @@ from .projector import Projector
 from .text import ASSET, HFTextTokenizer, SentencePieceTokenizer, TextTokenizer
 
 LLM_SIZES = ("base", "large")
-PROTOCOLS = ("finetune", "plug")
 
 
 def resolve_profile(profile: str | Profile) -> Profile:

@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 TRACKS: tuple[str, ...] = ("tiny", "short", "long")  # LangAuto-Tiny/-Short/-Long stand-ins (tokenbench.sim)
-PROTOCOLS: tuple[str, ...] = ("finetune", "plug")
 DEVICES: tuple[str, ...] = ("cpu", "cuda")
 
 

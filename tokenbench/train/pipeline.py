@@ -46,7 +46,7 @@ from tokenbench.agent import ModelPolicy
 from tokenbench.atomic import atomic_path, atomic_write_text
 from tokenbench.model.build import build_mllm, build_reducer, resolve_profile
 from tokenbench.model.mllm import DrivingMLLM
-from tokenbench.profiles import Profile
+from tokenbench.profiles import PROTOCOLS, Profile
 from tokenbench.sim.collect import CollectConfig, collect
 from tokenbench.sim.collect_workers import collect_in_workers
 from tokenbench.sim.dagger import ExpertLabelledPolicy
@@ -87,7 +87,6 @@ from .pseudo_labels import pseudo_labels
 from .recipe import Recipe
 
 PACKAGED_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "weights"
-PROTOCOLS = ("finetune", "plug")
 
 
 def home() -> Path:
