@@ -156,3 +156,44 @@ def test_reproduce_command_takes_routes_per_track_from_config_json(tmp_path):
                                                           "config": {"routes_per_track": recorded}}))
         assert cli("report", tmp_path, "--no-plots") == 0
         assert flag in (tmp_path / "report.md").read_text()
+
+
+def test_replicate_ranks_and_their_agreement(tmp_path):
+    """Three replicates of the fixture: replicate 1 a copy, replicate 2 with every DS d turned into
+    100 - d (the order reversed). Ranks within each replicate follow the DS means, Spearman's rho is
+    1 between equal orders and -1 between reversed ones; a reducer missing from a replicate is not ranked."""
+    import csv
+
+    from tokenbench.run import report as report_lib
+
+    rows = read_csv(FIXTURE)
+
+    def replicate(r, s, flip):
+        ds = r["ds"] if r["ds"] == "" or not flip else repr(100 - float(r["ds"]))
+        return {**r, "cell_id": r["cell_id"] + f"/replicate{s}", "replicate": str(s), "ds": ds}
+
+    table_rows = ([{**r, "replicate": "0"} for r in rows] + [replicate(r, 1, False) for r in rows]
+                  + [replicate(r, 2, True) for r in rows if r["reducer"] != "divprune"])
+    with open(tmp_path / "results.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=[*rows[0].keys(), "replicate"])
+        writer.writeheader()
+        writer.writerows(table_rows)
+    df = report_lib.load_frame(tmp_path / "results.csv")
+    ds = report_lib.replicate_ds(df, 120, "long")
+    assert "`divprune`" not in ds.index and {"`all`", "`tome`", "`storm`"} <= set(ds.index)
+    n = len(ds)
+    means = {rid: statistics.mean(float(r["ds"]) for r in rows if f"`{r['reducer']}`" == rid
+                                  and r["track"] == "long" and r["ds"] != ""
+                                  and r["budget"] == ("600" if rid == "`all`" else "120"))
+             for rid in ds.index}
+    best = max(means, key=means.get)
+    assert ds.loc[best, 0] == pytest.approx(means[best])
+    assert {(a, b): round(rho, 9) for a, b, rho in report_lib.rank_agreement(ds)} == {
+        (0, 1): 1.0, (0, 2): -1.0, (1, 2): -1.0}
+
+    assert cli("report", tmp_path, "--no-plots") == 0
+    text = (tmp_path / "report.md").read_text()
+    section = text.split("rank in each training")[1].split("\n## ")[0]
+    line = next(x for x in section.splitlines() if x.startswith(f"| {best} | long |"))
+    assert line.startswith(f"| {best} | long | 1 | 1 | {n} | {(2 + n) / 3:.1f} |")
+    assert "on long (" in section and "0–1 1.00, 0–2 -1.00, 1–2 -1.00" in section

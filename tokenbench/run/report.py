@@ -288,6 +288,49 @@ def table_replicate_gaps(df: pd.DataFrame, budget: int, ref: str) -> str:
                  body)
 
 
+def replicate_ds(df: pd.DataFrame, budget: int, track: str) -> pd.DataFrame:
+    """DS of every reducer (rows, at `budget`; keep-every-token references at theirs) in each training
+    replicate (columns), each a mean over that replicate's runs on `track`; reducers missing a replicate
+    (no finished run in it) are left out, so every column ranks the same set."""
+    at_track, reps = df[df["track"] == track], replicate_ids(df)
+    means: dict[str, list[float]] = {}
+    for rid in dict.fromkeys(df["reducer"]):
+        rows = ok(reducer_rows(at_track, rid, budget))
+        if set(int(s) for s in rows["replicate"]) >= set(reps):
+            means[f"`{rid}`"] = [driving(rows[rows["replicate"] == s])["ds"][0] for s in reps]
+    return pd.DataFrame.from_dict(means, orient="index", columns=reps)
+
+
+def rank_agreement(ds: pd.DataFrame) -> list[tuple[int, int, float]]:
+    """Spearman's rho between every two replicates' DS orders (the Pearson correlation of their average
+    ranks, so ties are handled as scipy.stats.spearmanr does)."""
+    ranks = ds.rank(ascending=False, method="average")
+    cols = list(ranks.columns)
+    return [(a, b, float(ranks[a].corr(ranks[b]))) for i, a in enumerate(cols) for b in cols[i + 1:]]
+
+
+def table_replicate_ranks(df: pd.DataFrame, budget: int) -> str:
+    """Per track: every reducer's rank by DS within each training replicate (1 = best; ties share the
+    average rank), rows ordered by the mean rank, and Spearman's rho between the replicates' orders:
+    which of a ranking's comparisons survive another training of the same recipe."""
+    reps, out = replicate_ids(df), []
+    for track in [t for t in TRACKS if t in set(df["track"])]:
+        ds = replicate_ds(df, budget, track)
+        if len(ds) < 2:
+            continue
+        ranks = ds.rank(ascending=False, method="average")
+        ranks["mean"] = ranks.mean(axis=1)
+        body = [[rid, track, *[fmt_num(r[s], 3) for s in reps], fmt(r["mean"]),
+                 fmt(*stat(ds.loc[rid])[:2])]
+                for rid, r in ranks.sort_values("mean", kind="stable").iterrows()]
+        rhos = ", ".join(f"{a}–{b} {rho:.2f}" for a, b, rho in rank_agreement(ds))
+        out += [table(["reducer", "track", *[f"rank replicate {s}" for s in reps], "mean rank",
+                       "DS mean ± std over replicates"], body),
+                f"Spearman's ρ between the replicates' orders on {track} ({len(ds)} rows; replicates a–b): "
+                f"{rhos}.\n"]
+    return "\n".join(out)
+
+
 def table_infractions(df: pd.DataFrame, budget: int, track: str) -> str:
     cols = [f"{k}_per_km" for k in INFRACTION_TYPES]
     shown = [c for c in cols if ok(df)[c].fillna(0).abs().sum() > 0] or cols[:2]
@@ -391,6 +434,8 @@ def render(df: pd.DataFrame, run_dir: Path, plot_files: dict[str, str], notes: d
         if references:
             out += [f"## Training replicates — DS below `{references[0]}` within each training "
                     f"(budget {budget})\n", table_replicate_gaps(df, budget, references[0])]
+        out += [f"## Training replicates — each reducer's rank in each training (budget {budget})\n",
+                table_replicate_ranks(df, budget)]
     out += [f"## Infractions per km (track {track}, budget {budget}; mean over runs)\n",
             table_infractions(df, budget, track)]
     out.append("## Plots\n")
