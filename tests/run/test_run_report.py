@@ -197,3 +197,14 @@ def test_replicate_ranks_and_their_agreement(tmp_path):
     line = next(x for x in section.splitlines() if x.startswith(f"| {best} | long |"))
     assert line.startswith(f"| {best} | long | 1 | 1 | {n} | {(2 + n) / 3:.1f} |")
     assert "on long (" in section and "0–1 1.00, 0–2 -1.00, 1–2 -1.00" in section
+    assert f" 0 of {n * (n - 1) // 2} pairs" in section  # reversed in replicate 2: no pair keeps its order
+
+
+def test_consistent_pairs_counts_orders_kept_in_every_replicate():
+    import pandas as pd
+
+    from tokenbench.run.report import consistent_pairs
+
+    ds = pd.DataFrame({0: [3.0, 2.0, 1.0], 1: [3.0, 1.0, 2.0], 2: [3.0, 2.0, 2.0]})
+    # (0, 1) and (0, 2) keep their order; (1, 2) flips in replicate 1 and ties in replicate 2
+    assert consistent_pairs(ds) == (2, 3)

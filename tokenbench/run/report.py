@@ -309,6 +309,15 @@ def rank_agreement(ds: pd.DataFrame) -> list[tuple[int, int, float]]:
     return [(a, b, float(ranks[a].corr(ranks[b]))) for i, a in enumerate(cols) for b in cols[i + 1:]]
 
 
+def consistent_pairs(ds: pd.DataFrame) -> tuple[int, int]:
+    """(pairs of rows whose DS order is the same, strictly, in every replicate; all pairs). Two rows of
+    equal quality keep their order over S replicates by chance with probability 2 / 2^S (1 in 4 for 3)."""
+    values = ds.to_numpy()
+    pairs = [(i, j) for i in range(len(values)) for j in range(i + 1, len(values))]
+    same = sum(1 for i, j in pairs if (values[i] > values[j]).all() or (values[i] < values[j]).all())
+    return same, len(pairs)
+
+
 def table_replicate_ranks(df: pd.DataFrame, budget: int) -> str:
     """Per track: every reducer's rank by DS within each training replicate (1 = best; ties share the
     average rank), rows ordered by the mean rank, and Spearman's rho between the replicates' orders:
@@ -324,10 +333,12 @@ def table_replicate_ranks(df: pd.DataFrame, budget: int) -> str:
                  fmt(*stat(ds.loc[rid])[:2])]
                 for rid, r in ranks.sort_values("mean", kind="stable").iterrows()]
         rhos = ", ".join(f"{a}–{b} {rho:.2f}" for a, b, rho in rank_agreement(ds))
+        same, pairs = consistent_pairs(ds)
         out += [table(["reducer", "track", *[f"rank replicate {s}" for s in reps], "mean rank",
                        "DS mean ± std over replicates"], body),
                 f"Spearman's ρ between the replicates' orders on {track} ({len(ds)} rows; replicates a–b): "
-                f"{rhos}.\n"]
+                f"{rhos}. {same} of {pairs} pairs of rows are in the same order in every replicate (two "
+                f"rows of equal quality would be by chance with probability {2 / 2 ** len(reps):.2g}).\n"]
     return "\n".join(out)
 
 
