@@ -164,7 +164,7 @@ def test_replicate_ranks_and_their_agreement(tmp_path):
     1 between equal orders and -1 between reversed ones; a reducer missing from a replicate is not ranked."""
     import csv
 
-    from tokenbench.run import report as report_lib
+    from tokenbench.run import report_replicates, report_stats
 
     rows = read_csv(FIXTURE)
 
@@ -178,8 +178,8 @@ def test_replicate_ranks_and_their_agreement(tmp_path):
         writer = csv.DictWriter(fh, fieldnames=[*rows[0].keys(), "replicate"])
         writer.writeheader()
         writer.writerows(table_rows)
-    df = report_lib.load_frame(tmp_path / "results.csv")
-    ds = report_lib.replicate_ds(df, 120, "long")
+    df = report_stats.load_frame(tmp_path / "results.csv")
+    ds = report_replicates.replicate_ds(df, 120, "long")
     assert "`divprune`" not in ds.index and {"`all`", "`tome`", "`storm`"} <= set(ds.index)
     n = len(ds)
     means = {rid: statistics.mean(float(r["ds"]) for r in rows if f"`{r['reducer']}`" == rid
@@ -188,7 +188,7 @@ def test_replicate_ranks_and_their_agreement(tmp_path):
              for rid in ds.index}
     best = max(means, key=means.get)
     assert ds.loc[best, 0] == pytest.approx(means[best])
-    assert {(a, b): round(rho, 9) for a, b, rho in report_lib.rank_agreement(ds)} == {
+    assert {(a, b): round(rho, 9) for a, b, rho in report_replicates.rank_agreement(ds)} == {
         (0, 1): 1.0, (0, 2): -1.0, (1, 2): -1.0}
 
     assert cli("report", tmp_path, "--no-plots") == 0
@@ -203,7 +203,7 @@ def test_replicate_ranks_and_their_agreement(tmp_path):
 def test_consistent_pairs_counts_orders_kept_in_every_replicate():
     import pandas as pd
 
-    from tokenbench.run.report import consistent_pairs
+    from tokenbench.run.report_replicates import consistent_pairs
 
     ds = pd.DataFrame({0: [3.0, 2.0, 1.0], 1: [3.0, 1.0, 2.0], 2: [3.0, 2.0, 2.0]})
     # (0, 1) and (0, 2) keep their order; (1, 2) flips in replicate 1 and ties in replicate 2

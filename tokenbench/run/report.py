@@ -10,18 +10,17 @@ DIR/config.json when it is there (the CSV cannot tell "all 16 routes" from "16")
     Table V    ACM variants (paper: tab:ACM_variants)
     plus a budget sweep, training replicates, infractions per km, failures and provenance.
 
-Statistics: a cell's DS/RC/IS are means over its routes; a table entry is the mean ± sample std over the
-cell's runs (SToRM reports means over three runs). With several training replicates (`--replicates`) the
-entries pool the runs of every replicate, and the replicates table gives each replicate's mean and the
-mean ± std over replicates (how far a row moves with the training). Only cells with status "ok" enter
-the statistics.
+Statistics (report_stats.py): a cell's DS/RC/IS are means over its routes; a table entry is the
+mean ± sample std over the cell's runs (SToRM reports means over three runs). With several training
+replicates (`--replicates`) the entries pool the runs of every replicate, and the replicate tables
+(report_replicates.py) give each replicate's mean, the mean ± std over replicates (how far a row moves
+with the training) and each reducer's rank per replicate. Only cells with status "ok" enter the
+statistics.
 The paper's numbers sit in their own, labelled columns (see paper_tables.SOURCE).
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -30,19 +29,29 @@ import pandas as pd
 from tokenbench.atomic import atomic_write_text
 
 from . import paper_tables as paper
+from . import report_replicates as replicates
 from .grid import TRACKS
-from .results import INFRACTION_TYPES, read_results_csv
+from .report_replicates import replicate_ids
+from .report_stats import (
+    driving,
+    first,
+    fmt,
+    fmt_num,
+    load_frame,
+    ok,
+    reducer_rows,
+    stat,
+    table,
+    total_tokens,
+)
+from .results import INFRACTION_TYPES
 
 TABLE1_IDS = ("all", "qformer", "storm")
 TABLE4_IDS = ("storm-transformer-nowindow", "storm-transformer", "storm-nowindow", "storm")
 TABLE5_IDS = ("storm-anchors", "storm-soft", "storm")
 
 
-# --------------------------------------------------------------------------------------- statistics
-def load_frame(csv_path: Path) -> pd.DataFrame:
-    return pd.DataFrame(read_results_csv(csv_path))
-
-
+# --------------------------------------------------------------------------------------- choices
 def main_budget(df: pd.DataFrame) -> int:
     """The profile's budget if the run has it (120 for default and paper), else the largest swept budget."""
     from ..profiles import PROFILES
@@ -57,76 +66,10 @@ def main_budget(df: pd.DataFrame) -> int:
     return max(reduced or budgets)
 
 
-def total_tokens(df: pd.DataFrame) -> int:
-    return int(df["visual_tokens"].max())
-
-
 def main_track(df: pd.DataFrame) -> str:
     """LangAuto-Long's stand-in if present (the paper's default track), else the longest track run."""
     present = [t for t in TRACKS if t in set(df["track"])]
     return present[-1] if present else str(df["track"].iloc[0])
-
-
-def reducer_rows(df: pd.DataFrame, reducer: str, budget: int) -> pd.DataFrame:
-    """Rows of `reducer` at `budget`; a keep-every-token reference (one budget, = its T*N visual tokens)
-    stands in at every budget."""
-    rows = df[df["reducer"] == reducer]
-    at_budget = rows[rows["budget"] == budget]
-    if len(at_budget) or rows.empty:
-        return at_budget
-    budgets = set(rows["budget"])
-    if len(budgets) == 1 and int(next(iter(budgets))) == total_tokens(df):
-        return rows
-    return at_budget
-
-
-def ok(df: pd.DataFrame) -> pd.DataFrame:
-    return df[df["status"] == "ok"]
-
-
-def stat(values: Iterable[float]) -> tuple[float, float, int]:
-    """(mean, sample std, n); std is nan for n < 2."""
-    vals = [float(v) for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
-    n = len(vals)
-    if n == 0:
-        return math.nan, math.nan, 0
-    mean = sum(vals) / n
-    std = math.sqrt(sum((v - mean) ** 2 for v in vals) / (n - 1)) if n > 1 else math.nan
-    return mean, std, n
-
-
-def fmt(mean: float, std: float = math.nan, digits: int = 1) -> str:
-    if math.isnan(mean):
-        return "–"
-    if math.isnan(std):
-        return f"{mean:.{digits}f}"
-    return f"{mean:.{digits}f} ± {std:.{digits}f}"
-
-
-def fmt_num(value: Any, sig: int = 4) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "–"
-    value = float(value)
-    if value == 0:
-        return "0"
-    return f"{value:.{sig}g}"
-
-
-def driving(rows: pd.DataFrame) -> dict[str, tuple[float, float, int]]:
-    """DS, RC, IS as mean ± std over runs (each run's value is already a mean over routes)."""
-    rows = ok(rows)
-    return {"ds": stat(rows["ds"]), "rc": stat(rows["rc"]), "is": stat(rows["is"])}
-
-
-def first(rows: pd.DataFrame, column: str) -> Any:
-    vals = [v for v in rows[column] if v is not None and not (isinstance(v, float) and math.isnan(v))]
-    return vals[0] if vals else None
-
-
-def table(header: list[str], body: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(row) + " |" for row in body]
-    return "\n".join(lines) + "\n"
 
 
 def paper_dri(row: paper.DrivingRow | None) -> list[str]:
@@ -242,106 +185,6 @@ def table_sweep(df: pd.DataFrame, track: str) -> str:
     return table(["reducer", *[f"DS @ {b}" for b in budgets]], body)
 
 
-def replicate_ids(df: pd.DataFrame) -> list[int]:
-    return sorted(set(int(r) for r in df["replicate"]))
-
-
-def table_replicates(df: pd.DataFrame, budget: int) -> str:
-    """Per reducer and track: DS of each training replicate (mean over its runs), then the mean ± sample
-    std over the replicates' means."""
-    reps = replicate_ids(df)
-    body = []
-    for rid in dict.fromkeys(df["reducer"]):
-        for track in [t for t in TRACKS if t in set(df["track"])]:
-            rows = reducer_rows(df[df["track"] == track], rid, budget)
-            if ok(rows).empty:
-                continue
-            means = [driving(rows[rows["replicate"] == s])["ds"][0] for s in reps]
-            body.append([f"`{rid}`", track, *[fmt(m) for m in means], fmt(*stat(means)[:2])])
-    return table(["reducer", "track", *[f"DS replicate {s}" for s in reps], "mean ± std over replicates"],
-                 body)
-
-
-def keep_all_ids(df: pd.DataFrame) -> list[str]:
-    """Reducers evaluated only at the profile's T*N tokens: the keep-every-token references (`all`)."""
-    return [rid for rid in dict.fromkeys(df["reducer"])
-            if set(int(b) for b in df[df["reducer"] == rid]["budget"]) == {total_tokens(df)}]
-
-
-def table_replicate_gaps(df: pd.DataFrame, budget: int, ref: str) -> str:
-    """Per reducer that is not a keep-every-token reference, and track: DS(ref) - DS(reducer) within each
-    training replicate (both means over that replicate's runs, the same traffic), then the mean ± sample
-    std over replicates: the harness's separation (issue 5's "all-token - random >= 20") read over
-    trainings, not one."""
-    references, reps = keep_all_ids(df), replicate_ids(df)
-    body = []
-    for rid in [r for r in dict.fromkeys(df["reducer"]) if r not in references]:
-        for track in [t for t in TRACKS if t in set(df["track"])]:
-            at_track = df[df["track"] == track]
-            rows, ref_rows = reducer_rows(at_track, rid, budget), reducer_rows(at_track, ref, budget)
-            if ok(rows).empty or ok(ref_rows).empty:
-                continue
-            gaps = [driving(ref_rows[ref_rows["replicate"] == s])["ds"][0]
-                    - driving(rows[rows["replicate"] == s])["ds"][0] for s in reps]
-            body.append([f"`{rid}`", track, *[fmt(g) for g in gaps], fmt(*stat(gaps)[:2])])
-    return table(["reducer", "track", *[f"gap replicate {s}" for s in reps], "mean ± std over replicates"],
-                 body)
-
-
-def replicate_ds(df: pd.DataFrame, budget: int, track: str) -> pd.DataFrame:
-    """DS of every reducer (rows, at `budget`; keep-every-token references at theirs) in each training
-    replicate (columns), each a mean over that replicate's runs on `track`; reducers missing a replicate
-    (no finished run in it) are left out, so every column ranks the same set."""
-    at_track, reps = df[df["track"] == track], replicate_ids(df)
-    means: dict[str, list[float]] = {}
-    for rid in dict.fromkeys(df["reducer"]):
-        rows = ok(reducer_rows(at_track, rid, budget))
-        if set(int(s) for s in rows["replicate"]) >= set(reps):
-            means[f"`{rid}`"] = [driving(rows[rows["replicate"] == s])["ds"][0] for s in reps]
-    return pd.DataFrame.from_dict(means, orient="index", columns=reps)
-
-
-def rank_agreement(ds: pd.DataFrame) -> list[tuple[int, int, float]]:
-    """Spearman's rho between every two replicates' DS orders (the Pearson correlation of their average
-    ranks, so ties are handled as scipy.stats.spearmanr does)."""
-    ranks = ds.rank(ascending=False, method="average")
-    cols = list(ranks.columns)
-    return [(a, b, float(ranks[a].corr(ranks[b]))) for i, a in enumerate(cols) for b in cols[i + 1:]]
-
-
-def consistent_pairs(ds: pd.DataFrame) -> tuple[int, int]:
-    """(pairs of rows whose DS order is the same, strictly, in every replicate; all pairs). Two rows of
-    equal quality keep their order over S replicates by chance with probability 2 / 2^S (1 in 4 for 3)."""
-    values = ds.to_numpy()
-    pairs = [(i, j) for i in range(len(values)) for j in range(i + 1, len(values))]
-    same = sum(1 for i, j in pairs if (values[i] > values[j]).all() or (values[i] < values[j]).all())
-    return same, len(pairs)
-
-
-def table_replicate_ranks(df: pd.DataFrame, budget: int) -> str:
-    """Per track: every reducer's rank by DS within each training replicate (1 = best; ties share the
-    average rank), rows ordered by the mean rank, and Spearman's rho between the replicates' orders:
-    which of a ranking's comparisons survive another training of the same recipe."""
-    reps, out = replicate_ids(df), []
-    for track in [t for t in TRACKS if t in set(df["track"])]:
-        ds = replicate_ds(df, budget, track)
-        if len(ds) < 2:
-            continue
-        ranks = ds.rank(ascending=False, method="average")
-        ranks["mean"] = ranks.mean(axis=1)
-        body = [[rid, track, *[fmt_num(r[s], 3) for s in reps], fmt(r["mean"]),
-                 fmt(*stat(ds.loc[rid])[:2])]
-                for rid, r in ranks.sort_values("mean", kind="stable").iterrows()]
-        rhos = ", ".join(f"{a}–{b} {rho:.2f}" for a, b, rho in rank_agreement(ds))
-        same, pairs = consistent_pairs(ds)
-        out += [table(["reducer", "track", *[f"rank replicate {s}" for s in reps], "mean rank",
-                       "DS mean ± std over replicates"], body),
-                f"Spearman's ρ between the replicates' orders on {track} ({len(ds)} rows; replicates a–b): "
-                f"{rhos}. {same} of {pairs} pairs of rows are in the same order in every replicate (two "
-                f"rows of equal quality would be by chance with probability {2 / 2 ** len(reps):.2g}).\n"]
-    return "\n".join(out)
-
-
 def table_infractions(df: pd.DataFrame, budget: int, track: str) -> str:
     cols = [f"{k}_per_km" for k in INFRACTION_TYPES]
     shown = [c for c in cols if ok(df)[c].fillna(0).abs().sum() > 0] or cols[:2]
@@ -439,14 +282,7 @@ def render(df: pd.DataFrame, run_dir: Path, plot_files: dict[str, str], notes: d
     ]
     if len(set(df["budget"]) - {total_tokens(df)}) > 1:
         out += [f"## Budget sweep — DS against budget (track {track})\n", table_sweep(df, track)]
-    if len(replicate_ids(df)) > 1:
-        out += [f"## Training replicates — DS per training (budget {budget})\n", table_replicates(df, budget)]
-        references = keep_all_ids(df)
-        if references:
-            out += [f"## Training replicates — DS below `{references[0]}` within each training "
-                    f"(budget {budget})\n", table_replicate_gaps(df, budget, references[0])]
-        out += [f"## Training replicates — each reducer's rank in each training (budget {budget})\n",
-                table_replicate_ranks(df, budget)]
+    out += replicates.sections(df, budget)
     out += [f"## Infractions per km (track {track}, budget {budget}; mean over runs)\n",
             table_infractions(df, budget, track)]
     out.append("## Plots\n")
