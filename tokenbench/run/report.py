@@ -232,8 +232,9 @@ def reproduce_command(df: pd.DataFrame, routes_per_track: int | str | None = Non
     routes = sorted(set(int(r) for r in ok(df)["routes"].dropna())) if len(ok(df)) else []
     parts = [f"tokenbench run --reducers {reducers}", f"--budgets {','.join(map(str, budgets))}",
              f"--tracks {tracks}", f"--runs {int(df['run'].max()) + 1}"]
-    if len(replicates.replicate_ids(df)) > 1:
-        parts.append(f"--replicates {max(replicates.replicate_ids(df)) + 1}")
+    replicate_ids = replicates.replicate_ids(df)
+    if len(replicate_ids) > 1:
+        parts.append(f"--replicates {max(replicate_ids) + 1}")
     if routes_per_track is not None:
         parts.append(f"--routes-per-track {routes_per_track}")
     elif len(routes) == 1:
