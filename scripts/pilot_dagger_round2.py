@@ -61,8 +61,9 @@ from tokenbench.train.checkpoints import load_prefixed, prefixed
 from tokenbench.train.collect import load_all
 from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store
 from tokenbench.train.evaluate import open_loop_errors
-from tokenbench.train.pipeline import Trainer, default_data_dir
 from tokenbench.train.recipe import Recipe
+from tokenbench.train.trainer import Trainer
+from tokenbench.train.weights_dirs import default_data_dir
 
 MODELS = ("round1", "round2")
 FIT_FILE = "all-token-round2.safetensors"

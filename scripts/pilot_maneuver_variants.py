@@ -51,8 +51,9 @@ from tokenbench.train.checkpoints import load_prefixed, prefixed
 from tokenbench.train.collect import recipe_collections
 from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store, split_episodes
 from tokenbench.train.instruction_probe import instruction_probe
-from tokenbench.train.pipeline import Trainer, default_data_dir
 from tokenbench.train.recipe import Recipe
+from tokenbench.train.trainer import Trainer
+from tokenbench.train.weights_dirs import default_data_dir
 
 KINDS = ("turn_left", "turn_right", "go_straight", "change_lane_left", "change_lane_right")
 

@@ -33,8 +33,8 @@ from tokenbench.agent import ModelPolicy  # noqa: E402
 from tokenbench.profiles import Profile, get_profile  # noqa: E402
 from tokenbench.sim.evaluate import evaluate  # noqa: E402
 from tokenbench.train.checkpoints import all_token_path, dagger_round_path, encoder_path  # noqa: E402
-from tokenbench.train.pipeline import Trainer  # noqa: E402
 from tokenbench.train.recipe import Recipe  # noqa: E402
+from tokenbench.train.trainer import Trainer  # noqa: E402
 
 
 def next_round_profile(profile: Profile) -> Profile:

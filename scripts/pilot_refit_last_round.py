@@ -70,8 +70,8 @@ from tokenbench.train.checkpoints import (  # noqa: E402
     load_prefixed,
 )
 from tokenbench.train.hashes import needs_pseudo_labels  # noqa: E402
-from tokenbench.train.pipeline import Trainer, torch_threads, with_reducer  # noqa: E402
 from tokenbench.train.recipe import Recipe, apply_overrides  # noqa: E402
+from tokenbench.train.trainer import Trainer, torch_threads, with_reducer  # noqa: E402
 
 # Recipe fields a refit of the last round may override: how the last round and stage 3 are fitted.
 # Anything else (the data, the encoder, the DAgger collection, the rounds) would make the copied

@@ -28,7 +28,8 @@ from tokenbench.train import weights_dir
 from tokenbench.train.checkpoints import read_meta
 from tokenbench.train.instruction_probe import SIDED, instruction_probe
 from tokenbench.train.loading import load_weights
-from tokenbench.train.pipeline import Trainer, default_data_dir, with_reducer
+from tokenbench.train.trainer import Trainer, with_reducer
+from tokenbench.train.weights_dirs import default_data_dir
 
 
 def main() -> None:

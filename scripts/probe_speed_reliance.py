@@ -35,7 +35,8 @@ from tokenbench.profiles import get_profile
 from tokenbench.sim.spec import WAYPOINT_DT, WAYPOINTS
 from tokenbench.train import weights_dir
 from tokenbench.train.loading import load_weights
-from tokenbench.train.pipeline import Trainer, default_data_dir, with_reducer
+from tokenbench.train.trainer import Trainer, with_reducer
+from tokenbench.train.weights_dirs import default_data_dir
 
 HORIZON_S = WAYPOINTS * WAYPOINT_DT
 

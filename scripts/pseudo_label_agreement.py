@@ -54,17 +54,19 @@ def top_overlap(a: Tensor, b: Tensor, budget: int) -> Tensor:
 def replicate_labels(profile: str, replicate: int) -> Tensor:
     """Pseudo-labels [S, T*N] of training replicate `replicate`'s all-token model on the stage-3 samples
     (`Trainer.labels`: the samples and the cache stage 3 itself uses). Refuses an untrained model."""
-    from tokenbench.train import pipeline
+    from tokenbench.model.build import resolve_profile
+    from tokenbench.train.checkpoints import is_finished
+    from tokenbench.train.trainer import Trainer
+    from tokenbench.train.weights_dirs import default_data_dir, default_weights_dir, home, is_packaged
 
-    prof = pipeline.resolve_profile(profile)
-    root = pipeline.default_weights_dir(prof)
-    trainer = pipeline.Trainer(prof, root, pipeline.default_data_dir(prof), None, "base", True,
-                               replicate=replicate)
-    if pipeline.is_packaged(root) and not pipeline.is_finished(*trainer.all_token_ckpt()):
-        trainer.root = pipeline.home() / prof.name  # a replicate is trained beside a copy of the shipped
+    prof = resolve_profile(profile)
+    root = default_weights_dir(prof)
+    trainer = Trainer(prof, root, default_data_dir(prof), None, "base", True, replicate=replicate)
+    if is_packaged(root) and not is_finished(*trainer.all_token_ckpt()):
+        trainer.root = home() / prof.name  # a replicate is trained beside a copy of the shipped
     checkpoints = (("encoder", trainer.encoder_ckpt()), ("all-token model", trainer.all_token_ckpt()))
     for what, (path, chash) in checkpoints:
-        if not pipeline.is_finished(path, chash):
+        if not is_finished(path, chash):
             raise SystemExit(f"replicate:{replicate}: no trained {what} at {path}; train it first: "
                              f"tokenbench train --profile {prof.name} --reducers all --replicate {replicate}")
     trainer.encoder()  # loads (finished checkpoints are never retrained)

@@ -58,7 +58,7 @@ QUALITY = REPO / "benchmarks" / "baseline" / "quality.json"
 
 def test_quality_gate_on_shipped_default_weights(tmp_path):
     gate = json.loads(QUALITY.read_text())
-    from tokenbench.train.pipeline import PACKAGED_WEIGHTS
+    from tokenbench.train.weights_dirs import PACKAGED_WEIGHTS
 
     weights = PACKAGED_WEIGHTS / "default"
     if not (weights / "encoder.safetensors").exists():

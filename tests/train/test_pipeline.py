@@ -228,13 +228,13 @@ def test_shipped_float16_copies_load_with_the_same_hash(trained, tmp_path):
 def packaged_smoke(trained, tmp_path, monkeypatch):
     """The smoke weights shipped into a temporary package folder, with an empty TOKENBENCH_HOME:
     (data, packaged weights root)."""
-    from tokenbench.train import pipeline
+    from tokenbench.train import weights_dirs
     from tokenbench.train.ship import ship
 
     data, w = trained
     packaged = tmp_path / "assets" / "weights"
     ship(w, "smoke", dest=packaged / "smoke")
-    monkeypatch.setattr(pipeline, "PACKAGED_WEIGHTS", packaged)
+    monkeypatch.setattr(weights_dirs, "PACKAGED_WEIGHTS", packaged)
     monkeypatch.setenv("TOKENBENCH_HOME", str(tmp_path / "home"))
     return data, packaged
 
@@ -263,7 +263,7 @@ def test_what_the_shipped_weights_lack_is_trained_outside_the_package(packaged_s
 def test_dagger_round_trains_on_from_behaviour_cloning(trained):
     from tokenbench.sim.dataset import read_manifest
     from tokenbench.train.checkpoints import behaviour_cloning_path, read_meta
-    from tokenbench.train.pipeline import Trainer
+    from tokenbench.train.trainer import Trainer
 
     data, w = trained
     bc, final = behaviour_cloning_path(w, "proxy"), all_token_path(w, "proxy")
@@ -294,7 +294,7 @@ def test_missing_dagger_data_is_recollected_by_the_cloned_model(trained, tmp_pat
     import shutil
 
     from tokenbench.sim.dataset import read_manifest
-    from tokenbench.train.pipeline import Trainer
+    from tokenbench.train.trainer import Trainer
 
     data, w = trained
     copy = tmp_path / "data"
@@ -313,7 +313,7 @@ def test_missing_dagger_data_is_recollected_by_the_cloned_model(trained, tmp_pat
 
 
 def test_restarted_dagger_round_begins_at_the_initial_weights(trained):
-    from tokenbench.train.pipeline import Trainer
+    from tokenbench.train.trainer import Trainer
 
     data, w = trained
     trainer = Trainer(P, w, data, None, "base", progress=False)
@@ -332,7 +332,7 @@ def test_restarted_dagger_round_begins_at_the_initial_weights(trained):
 
 def test_no_dagger_round_means_behaviour_cloning_is_stage_2(tmp_path):
     from tokenbench.train.hashes import all_token_hash, behaviour_cloning_hash
-    from tokenbench.train.pipeline import Trainer
+    from tokenbench.train.trainer import Trainer
 
     bc_only = dataclasses.replace(P, train={**P.train, "dagger": {"episodes": 0}})
     trainer = Trainer(bc_only, tmp_path / "w", tmp_path / "data", None, "base", progress=False)
@@ -423,7 +423,7 @@ def test_dagger_collection_in_worker_processes_equals_one_process(trained, tmp_p
     import shutil
 
     from tokenbench.sim.dataset import read_manifest
-    from tokenbench.train.pipeline import Trainer
+    from tokenbench.train.trainer import Trainer
 
     data, w = trained
     three = dataclasses.replace(P, train={**P.train, "dagger": {**P.train["dagger"], "episodes": 3}})
@@ -447,7 +447,7 @@ def test_dagger_round_draws_kind_balanced_batches(trained, tmp_path, monkeypatch
     import shutil
 
     import tokenbench.train.all_token as all_token_module
-    from tokenbench.train.pipeline import Trainer
+    from tokenbench.train.trainer import Trainer
 
     data, w = trained
     root = tmp_path / "w"
@@ -484,7 +484,7 @@ def test_batch_balancing_enters_the_hashes_unless_uniform():
 def test_stale_copies_of_shipped_weights_are_replaced_and_trained_ones_kept(packaged_smoke):
     import shutil
 
-    from tokenbench.train import pipeline
+    from tokenbench.train import weights_dirs
 
     data, packaged = packaged_smoke
     root = ensure_trained(P, ["random"], "finetune", data_dir=data, progress=False, budget=10)
@@ -493,7 +493,7 @@ def test_stale_copies_of_shipped_weights_are_replaced_and_trained_ones_kept(pack
     # an older package's copy: another shipped checkpoint's bytes where the encoder's copy is
     stale = encoder_path(root)
     shutil.copyfile(all_token_path(packaged / "smoke", "proxy"), stale)
-    assert pipeline.user_weights_dir(P, packaged / "smoke") == root
+    assert weights_dirs.user_weights_dir(P, packaged / "smoke") == root
     assert stale.read_bytes() == encoder_path(packaged / "smoke").read_bytes()
     assert trained_here.stat().st_mtime_ns == mtime  # trained here (no stored_dtype): never touched
     build_mllm(P, "random", 10, weights=root)
@@ -548,7 +548,7 @@ def test_dagger_round2_pilot_script_runs_on_the_smoke_model(trained, tmp_path, m
     import importlib.util
     from pathlib import Path
 
-    from tokenbench.train.pipeline import torch_threads
+    from tokenbench.train.trainer import torch_threads
 
     monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
     data, weights = trained
@@ -595,7 +595,8 @@ def test_shipped_default_checkpoints_keep_their_config_hashes(tmp_path):
     cloning, every DAgger round's model, every adapter): a recipe field added with a neutral default
     (variants = 0) must not move any of them."""
     from tokenbench.train.checkpoints import read_meta
-    from tokenbench.train.pipeline import PACKAGED_WEIGHTS, Trainer, with_reducer
+    from tokenbench.train.trainer import Trainer, with_reducer
+    from tokenbench.train.weights_dirs import PACKAGED_WEIGHTS
 
     root = PACKAGED_WEIGHTS / "default"
     if not encoder_path(root).exists():
@@ -619,7 +620,8 @@ def test_two_dagger_rounds_chain_their_learners(trained, tmp_path):
 
     from tokenbench.sim.dataset import read_manifest
     from tokenbench.train.checkpoints import dagger_round_path, read_meta
-    from tokenbench.train.pipeline import Trainer, build_learner
+    from tokenbench.train.dagger_workers import build_learner
+    from tokenbench.train.trainer import Trainer
 
     data, w = trained
     two = dataclasses.replace(P, train={**P.train, "dagger": {**P.train["dagger"], "rounds": 2}})
@@ -673,7 +675,7 @@ def test_the_round2_pilot_trains_what_two_dagger_rounds_train(trained, tmp_path,
     from pathlib import Path
 
     from tokenbench.train.checkpoints import dagger_round_path
-    from tokenbench.train.pipeline import Trainer, torch_threads
+    from tokenbench.train.trainer import Trainer, torch_threads
 
     monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[2] / "scripts"))
@@ -767,7 +769,7 @@ def test_next_dagger_round_pilot_trains_the_pipelines_next_round(trained, load_s
     import shutil
 
     from tokenbench.train.checkpoints import dagger_round_path, read_meta
-    from tokenbench.train.pipeline import Trainer, torch_threads
+    from tokenbench.train.trainer import Trainer, torch_threads
 
     data, weights = trained
     module = load_script("pilot_next_dagger_round")
@@ -799,7 +801,7 @@ def test_refit_last_round_pilot_refits_only_the_last_round(trained, load_script,
     stage 3 refitted with another seed (own hashes), everything before it the source's, the source
     untouched; the refit model differs from the source's and drives."""
     from tokenbench.train.checkpoints import adapt_path, behaviour_cloning_path, read_meta
-    from tokenbench.train.pipeline import Trainer, torch_threads, with_reducer
+    from tokenbench.train.trainer import Trainer, torch_threads, with_reducer
 
     data, weights = trained
     module = load_script("pilot_refit_last_round")
@@ -864,7 +866,7 @@ def test_refit_stage3_trains_on_transplanted_pseudo_labels(trained, load_script,
     from safetensors.torch import save_file
 
     from tokenbench.train.checkpoints import adapt_path, read_meta
-    from tokenbench.train.pipeline import Trainer, torch_threads, with_reducer
+    from tokenbench.train.trainer import Trainer, torch_threads, with_reducer
 
     data, weights = trained
     module = load_script("pilot_refit_last_round")
@@ -902,7 +904,7 @@ def test_lateral_weight_weights_the_lateral_error_and_enters_the_hashes():
 
     from tokenbench.train.hashes import adapt_hash, all_token_hash, behaviour_cloning_hash
     from tokenbench.train.objective import waypoint_l1
-    from tokenbench.train.pipeline import with_reducer
+    from tokenbench.train.trainer import with_reducer
 
     pred, target = torch.randn(4, 10, 2), torch.randn(4, 10, 2)
     assert torch.equal(waypoint_l1(pred, target), F.l1_loss(pred, target))
@@ -927,7 +929,7 @@ def test_training_replicate_refits_what_the_seed_refit_pilot_refits(trained, loa
     import shutil
 
     from tokenbench.train.checkpoints import read_meta
-    from tokenbench.train.pipeline import Trainer, torch_threads
+    from tokenbench.train.trainer import Trainer, torch_threads
 
     data, weights = trained
     root = tmp_path / "w"

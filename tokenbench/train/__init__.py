@@ -10,9 +10,10 @@ See tokenbench/train/pipeline.py for the stages and docs/model.md for the recipe
 """
 
 from .checkpoints import CheckpointError
-from .pipeline import default_data_dir as data_dir
-from .pipeline import default_weights_dir as weights_dir
-from .pipeline import ensure_trained, is_packaged
+from .pipeline import ensure_trained
 from .recipe import Recipe
+from .weights_dirs import default_data_dir as data_dir
+from .weights_dirs import default_weights_dir as weights_dir
+from .weights_dirs import is_packaged
 
 __all__ = ["CheckpointError", "Recipe", "data_dir", "ensure_trained", "is_packaged", "weights_dir"]

@@ -21,7 +21,7 @@ from tokenbench.atomic import atomic_path, atomic_write_text
 from tokenbench.profiles import get_profile
 
 from .checkpoints import read_meta
-from .pipeline import PACKAGED_WEIGHTS
+from .weights_dirs import PACKAGED_WEIGHTS
 
 
 def ship(src: Path, profile: str = "default", dest: Path | None = None) -> Path:
