@@ -11,18 +11,21 @@ and the same uniformly random cells:
     all-cells     a random order of the 100 cells dealt out in blocks of 20, newest frame first
                   (frames 5..1 disjoint, frame 0 repeats frame 5's cells; coverage 1.0)
 
-Every variant is adapted with the stage-3 recipe of every reducer (`tokenbench.train.adapt`: projector
-and head from the shipped all-token model, encoder and LLM frozen, the same samples, steps and seed)
-and then driven in closed loop exactly as `tokenbench drive` drives a reducer. A diagnostic, not a
-benchmark row: the variants are no methods of any paper and are not registered.
+Two protocols, as for every reducer: `finetune`, each variant adapted with the stage-3 recipe of every
+reducer (`tokenbench.train.adapt`: projector and head from the shipped all-token model, encoder and LLM
+frozen, the same samples, steps and seed), and `plug`, each variant on the all-token model unadapted
+(no training at all, so the variants differ in nothing but the selection). Both are driven in closed
+loop exactly as `tokenbench drive` drives a reducer. A diagnostic, not a benchmark row: the variants
+are no methods of any paper and are not registered.
 
     python scripts/ablate_cell_coverage.py train --out OUT [--data DIR] [--workers 2]
-    python scripts/ablate_cell_coverage.py drive --out OUT --variant V --track T --runs 3
+    python scripts/ablate_cell_coverage.py drive --out OUT --variant V --track T --runs 3 [--protocol plug]
     python scripts/ablate_cell_coverage.py table --out OUT
 
 `train` writes OUT/<variant>.safetensors (projector + head) and OUT/train.json (open-loop errors on the
-held-out expert episodes); `drive` writes OUT/drive-<variant>-<track>.json (resumable, the record of
-`tokenbench drive --json`); `table` prints both. Finished files are never retrained or overwritten.
+held-out expert episodes, both protocols); `drive` writes OUT/drive-<protocol>-<variant>-<track>.json
+(resumable, the record of `tokenbench drive --json`); `table` prints both. Finished files are never
+retrained or overwritten.
 """
 
 from __future__ import annotations
@@ -149,24 +152,25 @@ def train(args: argparse.Namespace) -> None:
         trainer.encoder()
         trainer.all_token()
         samples, bank = trainer.adapt_samples(), trainer.bank(trainer.adapt_split)
+        heldout = trainer.bank("heldout"), trainer.samples("heldout")
         for variant in args.variants:
             path = args.out / f"{variant}.safetensors"
             if path.exists() and variant in record:
                 print(f"{variant}: trained ({path})")
                 continue
             model = with_variant(trainer.base, variant, recipe.seed)
+            plugged = open_loop_errors(model, *heldout, seed=recipe.seed)  # before adaptation
             start = time.perf_counter()
             fit = adapt_reducer(model, bank, samples, recipe, None, progress=True)
-            errors = open_loop_errors(model, trainer.bank("heldout"), trainer.samples("heldout"),
-                                      seed=recipe.seed)
+            errors = open_loop_errors(model, *heldout, seed=recipe.seed)
             tensors = {**prefixed(model.projector, "projector"), **prefixed(model.head, "head")}
             with atomic_path(path) as tmp:
                 save_file({k: v.contiguous() for k, v in tensors.items()}, tmp,
                           metadata={"variant": variant, "weights": str(root)})
-            record[variant] = {"open_loop": errors, "fit": fit.to_dict(), "samples": len(samples),
-                               "seconds": round(time.perf_counter() - start, 1)}
+            record[variant] = {"open_loop": errors, "open_loop_plug": plugged, "fit": fit.to_dict(),
+                               "samples": len(samples), "seconds": round(time.perf_counter() - start, 1)}
             atomic_write_text(record_path, json.dumps(record, indent=1, sort_keys=True) + "\n")
-            print(f"{variant}: open loop {errors}")
+            print(f"{variant}: open loop {errors} (plugged in, before adaptation: {plugged})")
 
 
 def drive(args: argparse.Namespace) -> None:
@@ -177,21 +181,24 @@ def drive(args: argparse.Namespace) -> None:
 
     torch.set_num_threads(1)
     path = args.out / f"{args.variant}.safetensors"
-    if not path.exists():
+    if args.protocol == "finetune" and not path.exists():
         raise SystemExit(f"{path} is missing: run `train --out {args.out}` first")
     root = args.weights or weights_dir(args.profile)
     base = build_mllm(args.profile, BASE, weights=root, protocol="plug", seed=args.seed)
-    model = with_variant(base, args.variant, 0)
-    tensors = load_file(str(path))
-    load_prefixed(model.projector, tensors, "projector", path)
-    load_prefixed(model.head, tensors, "head", path)
-    policy = ModelPolicy(model.eval(), seed=args.seed, name=f"{BASE}:{args.variant}")
-    config = {"variant": args.variant, "profile": args.profile, "weights": str(root)}
-    results = args.out / f"drive-{args.variant}-{args.track}.json"
-    _, summary = evaluate(args.track, policy, seed=args.seed, runs=args.runs, results_path=results,
-                          agent_config=config)
+    model = with_variant(base, args.variant, 0)  # plug: the all-token model's projector and head
+    if args.protocol == "finetune":
+        tensors = load_file(str(path))
+        load_prefixed(model.projector, tensors, "projector", path)
+        load_prefixed(model.head, tensors, "head", path)
+    policy = ModelPolicy(model.eval(), seed=args.seed, name=f"{BASE}:{args.variant}:{args.protocol}")
+    config = {"variant": args.variant, "protocol": args.protocol, "profile": args.profile,
+              "weights": str(root)}
+    routes = args.routes.split(",") if args.routes else None
+    name = f"drive-{args.protocol}-{args.variant}-{args.track}" + (f"-{'-'.join(routes)}" if routes else "")
+    _, summary = evaluate(args.track, policy, seed=args.seed, runs=args.runs, route_ids=routes,
+                          results_path=args.out / f"{name}.json", agent_config=config)
     ds = summary["ds"]
-    print(f"{args.variant} {args.track}: DS {ds['mean']:.1f} ± {ds['std']:.1f}  "
+    print(f"{args.variant} ({args.protocol}) {args.track}: DS {ds['mean']:.1f} ± {ds['std']:.1f}  "
           f"RC {summary['rc']['mean']:.1f}  IS {summary['is']['mean']:.2f}")
 
 
@@ -199,17 +206,18 @@ def table(args: argparse.Namespace) -> None:
     record_path = args.out / "train.json"
     record = json.loads(record_path.read_text()) if record_path.exists() else {}
     tracks = ("tiny", "short", "long")
-    print(f"{'variant':12s} {'open-loop l1 / ADE / FDE (m)':>30s}" + "".join(f" {t + ' DS / RC / IS':>26s}"
-                                                                       for t in tracks))
-    for variant in VARIANTS:
-        ol = record.get(variant, {}).get("open_loop")
-        cells = [f"{ol['l1']:.3f} / {ol['ade']:.3f} / {ol['fde']:.3f}" if ol else "-"]
-        for t in tracks:
-            f = args.out / f"drive-{variant}-{t}.json"
-            s = json.loads(f.read_text()).get("summary") if f.exists() else None
-            cells.append(f"{s['ds']['mean']:.1f} ± {s['ds']['std']:.1f} / {s['rc']['mean']:.1f} / "
-                         f"{s['is']['mean']:.2f}" if s else "-")
-        print(f"{variant:12s} {cells[0]:>30s}" + "".join(f" {c:>26s}" for c in cells[1:]))
+    head = f"{'protocol':9s} {'variant':12s} {'open-loop l1 / ADE / FDE (m)':>30s}"
+    print(head + "".join(f" {t + ' DS / RC / IS':>26s}" for t in tracks))
+    for protocol, key in (("finetune", "open_loop"), ("plug", "open_loop_plug")):
+        for variant in VARIANTS:
+            ol = record.get(variant, {}).get(key)
+            cells = [f"{ol['l1']:.3f} / {ol['ade']:.3f} / {ol['fde']:.3f}" if ol else "-"]
+            for t in tracks:
+                f = args.out / f"drive-{protocol}-{variant}-{t}.json"
+                s = json.loads(f.read_text()).get("summary") if f.exists() else None
+                cells.append(f"{s['ds']['mean']:.1f} ± {s['ds']['std']:.1f} / {s['rc']['mean']:.1f} / "
+                             f"{s['is']['mean']:.2f}" if s else "-")
+            print(f"{protocol:9s} {variant:12s} {cells[0]:>30s}" + "".join(f" {c:>26s}" for c in cells[1:]))
 
 
 def main() -> None:
@@ -229,6 +237,8 @@ def main() -> None:
     d.add_argument("--variant", required=True, choices=VARIANTS)
     d.add_argument("--track", required=True)
     d.add_argument("--runs", type=int, default=3)
+    d.add_argument("--protocol", default="finetune", choices=("finetune", "plug"))
+    d.add_argument("--routes", default=None, help="comma-separated route ids (default: all)")
     d.add_argument("--seed", type=int, default=0, help="seed offset of the first run")
     args = ap.parse_args()
     if args.cmd == "train":
