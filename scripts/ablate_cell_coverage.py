@@ -184,7 +184,7 @@ def drive(args: argparse.Namespace) -> None:
     if args.protocol == "finetune" and not path.exists():
         raise SystemExit(f"{path} is missing: run `train --out {args.out}` first")
     root = args.weights or weights_dir(args.profile)
-    base = build_mllm(args.profile, BASE, weights=root, protocol="plug", seed=args.seed)
+    base = build_mllm(args.profile, BASE, weights=root, protocol="plug")  # the variants have no parameters
     model = with_variant(base, args.variant, 0)  # plug: the all-token model's projector and head
     if args.protocol == "finetune":
         tensors = load_file(str(path))
