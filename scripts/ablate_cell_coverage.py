@@ -43,6 +43,7 @@ from torch import Tensor
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 import reducers  # noqa: E402
+from reducers._ops import batched_gather  # noqa: E402
 from reducers.api import Context, frame_budgets  # noqa: E402
 from reducers.random_select import RandomSelect  # noqa: E402
 from tokenbench.atomic import atomic_path, atomic_write_text  # noqa: E402
@@ -107,7 +108,7 @@ class CellSelect(reducers.Reducer):
     def _reduce(self, tokens: Tensor, ctx: Context) -> Tensor:
         keep = self._index(cell_draw(ctx, tokens.shape[0]), frame_budgets(self.budget, ctx.T))
         ctx.source_index = keep.to(tokens.device)
-        return tokens.gather(1, ctx.source_index.unsqueeze(-1).expand(-1, -1, tokens.shape[2]))
+        return batched_gather(tokens, ctx.source_index)
 
     def extra_repr(self) -> str:
         return f"{super().extra_repr()}, rule={self.rule!r}"
