@@ -1,0 +1,238 @@
+"""Does the model respond to the other vehicles? A closed-loop counterfactual probe.
+
+The README infers, from linear probes and a cell-coverage ablation, that the trained policy drives
+mainly from the road and its own speed and gets little from the other vehicles. This isolates it. The
+model drives a track (its own states, the episode unchanged); at every step
+`tokenbench.sim.counterfactual.VehicleCounterfactualPolicy` also asks a second copy of the model fed
+sensors rendered with every other vehicle hidden (its whole frame window vehicle-free), and the
+privileged expert in the real and in the vehicle-free state. Per step, from each plan's 10 waypoints:
+
+    v      planned speed: the last waypoint's forward distance / 2.5 s (m/s)
+    y      the last waypoint's lateral offset (m, left +)
+    response to traffic = v(free) - v(real): how much the vehicles slow the plan (expert: > 0 only
+           where a leader, a yield or a held lane slows it); lateral: y(real) - y(free)
+
+`drive` writes one resumable record per (reducer, track) (one entry per route, rewritten atomically;
+a record of another config is refused). `table` summarises records:
+
+    slows >= 2        steps where the traffic slows the expert's plan by at least 2 m/s: their mean
+                      v of each plan and the model's share of the expert's response (mean response
+                      model / mean response expert; 1 = as much as the expert, 0 = none)
+    pre-collision     the last 3 s before each episode's vehicle collision, the same means
+    traffic-free      steps where the traffic moves the expert's plan by under 0.25 m/s: the model's
+                      mean |response| there (what the vehicles move it by when they need not)
+    lateral           steps where the traffic moves the expert's 2.5-s waypoint sideways by >= 1 m
+                      (holding a lane): the model's share of that shift, in the expert's direction
+
+    python scripts/probe_vehicle_response.py drive --reducer all --track long --out DIR/all-long.json
+        [--budget 120] [--routes l01,l02] [--seed 0] [--weights W]
+    python scripts/probe_vehicle_response.py table DIR/*.json [--json summary.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+
+from tokenbench.atomic import atomic_write_bytes  # noqa: E402
+from tokenbench.sim.spec import POLICY_HZ, WAYPOINT_DT, WAYPOINTS  # noqa: E402
+
+FORMAT = "tokenbench-vehicle-response"
+PLANS = ("learner", "learner_free", "expert", "expert_free")
+HORIZON_S = WAYPOINTS * WAYPOINT_DT
+SLOWS_MPS = 2.0
+FREE_MPS = 0.25
+LATERAL_M = 1.0
+PRE_COLLISION_S = 3.0
+
+
+# -- drive --------------------------------------------------------------------------------------------
+def step_row(plans) -> dict:
+    """One StepPlans -> {"step", "speed", "v": [4], "y": [4]} in PLANS order (rounded to mm / mm/s)."""
+    wps = [np.asarray(getattr(plans, name), np.float64) for name in PLANS]
+    return {"step": plans.step, "speed": round(plans.speed, 3),
+            "v": [round(float(w[-1, 0]) / HORIZON_S, 3) for w in wps],
+            "y": [round(float(w[-1, 1]), 3) for w in wps]}
+
+
+def load_record(path: Path, config: dict) -> dict:
+    if not path.exists():
+        return {"format": FORMAT, "config": config, "routes": []}
+    record = json.loads(path.read_text())
+    if record.get("format") != FORMAT or record.get("config") != config:
+        raise SystemExit(f"{path} holds another probe (config {record.get('config')}); this one is "
+                         f"{config}. Choose another --out.")
+    return record
+
+
+def drive(args: argparse.Namespace) -> None:
+    from tokenbench.agent import build_model_policy
+    from tokenbench.agent.policy import ModelPolicy
+    from tokenbench.sim.counterfactual import VehicleCounterfactualPolicy
+    from tokenbench.sim.episode import run_route
+    from tokenbench.sim.tracks import load_track, select_routes
+
+    torch.set_num_threads(args.threads)
+    routes = select_routes(load_track(args.track), args.routes.split(",") if args.routes else None,
+                           args.track)
+    config = {"reducer": args.reducer, "budget": args.budget, "profile": args.profile,
+              "weights": args.weights, "track": args.track, "seed": args.seed,
+              "routes": [r.id for r in routes]}
+    record = load_record(args.out, config)
+    done = {r["route_id"] for r in record["routes"]}
+    learner = build_model_policy(args.reducer, args.budget, profile=args.profile, weights=args.weights,
+                                 train_missing=False, seed=args.seed)
+    # the same model and seed: a stochastic reducer draws the same tokens for both copies each step
+    learner_free = ModelPolicy(learner.model, seed=learner.seed, name=learner.name)
+    policy = VehicleCounterfactualPolicy(learner, learner_free)
+    bar = tqdm(routes, desc=f"{learner.name} {args.track}", unit="route", initial=len(done))
+    for route in routes:
+        if route.id in done:
+            continue
+        result = run_route(route, policy, seed_offset=args.seed)
+        record["routes"].append({"route_id": route.id, "result": result.to_dict(),
+                                 "steps": [step_row(p) for p in policy.log]})
+        atomic_write_bytes(args.out, (json.dumps(record) + "\n").encode())
+        bar.update(1)
+        bar.set_postfix(ds=f"{result.ds:.0f}")
+    bar.close()
+    record["complete"] = True
+    atomic_write_bytes(args.out, (json.dumps(record) + "\n").encode())
+
+
+# -- table --------------------------------------------------------------------------------------------
+def step_arrays(record: dict) -> dict[str, np.ndarray]:
+    """Every step of a record -> v, y [S, 4] (PLANS order) and pre_collision [S] bool."""
+    v, y, pre = [], [], []
+    window = int(round(PRE_COLLISION_S * POLICY_HZ))
+    for route in record["routes"]:
+        steps = route["steps"]
+        result = route["result"]
+        crashed = result["termination"] == "collision" and result["infractions"]["collision_vehicle"] > 0
+        for i, s in enumerate(steps):
+            v.append(s["v"])
+            y.append(s["y"])
+            pre.append(crashed and i >= len(steps) - window)
+    return {"v": np.asarray(v, np.float64).reshape(-1, 4), "y": np.asarray(y, np.float64).reshape(-1, 4),
+            "pre_collision": np.asarray(pre, bool)}
+
+
+def _means(v: np.ndarray, mask: np.ndarray) -> dict:
+    """Mean planned speed of each plan, responses and the model's share, over the masked steps."""
+    n = int(mask.sum())
+    if n == 0:
+        return {"steps": 0}
+    m = v[mask].mean(0)
+    resp_model, resp_expert = m[1] - m[0], m[3] - m[2]
+    share = resp_model / resp_expert if abs(resp_expert) > 1e-9 else float("nan")
+    return {"steps": n, **{f"v_{name}": float(m[k]) for k, name in enumerate(PLANS)},
+            "response_model": float(resp_model), "response_expert": float(resp_expert), "share": float(share)}
+
+
+def summarise(record: dict) -> dict:
+    a = step_arrays(record)
+    v, y = a["v"], a["y"]
+    resp_expert = v[:, 3] - v[:, 2]
+    resp_model = v[:, 1] - v[:, 0]
+    lat_expert = y[:, 2] - y[:, 3]
+    lat_model = y[:, 0] - y[:, 1]
+    lateral = np.abs(lat_expert) >= LATERAL_M
+    free = np.abs(resp_expert) < FREE_MPS
+    slope = float(np.polyfit(resp_expert, resp_model, 1)[0]) if len(v) > 2 and resp_expert.std() > 0 \
+        else float("nan")
+    cfg = record["config"]
+    ds = [r["result"]["ds"] for r in record["routes"]]
+    collisions = sum(r["result"]["infractions"]["collision_vehicle"] for r in record["routes"])
+    return {
+        "reducer": cfg["reducer"], "budget": cfg["budget"], "track": cfg["track"], "seed": cfg["seed"],
+        "routes": len(record["routes"]), "ds": float(np.mean(ds)) if ds else float("nan"),
+        "vehicle_collisions": int(collisions),
+        "steps": len(v),
+        "slows": _means(v, resp_expert >= SLOWS_MPS),
+        "pre_collision": _means(v, a["pre_collision"]),
+        "traffic_free": {"steps": int(free.sum()),
+                         "model_abs_response": float(np.abs(resp_model[free]).mean()) if free.any() else
+                         float("nan")},
+        "slope": slope,
+        "lateral": {"steps": int(lateral.sum()),
+                    "expert_abs_shift": float(np.abs(lat_expert[lateral]).mean()) if lateral.any() else
+                    float("nan"),
+                    "share": float((lat_model[lateral] * np.sign(lat_expert[lateral])).mean()
+                                   / np.abs(lat_expert[lateral]).mean()) if lateral.any() else float("nan")},
+    }
+
+
+def _f(x: float, nd: int = 1) -> str:
+    return "-" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
+
+
+def table(summaries: Sequence[dict]) -> str:
+    lines = [
+        "Planned speed (m/s, 2.5-s waypoint) of the model and the expert, on the real sensors / state and "
+        "with the other vehicles hidden;",
+        "share = the model's slow-down for the traffic / the expert's (1 = as much, 0 = none).",
+        "",
+        "| reducer | track | DS | steps | slows>=2: steps | expert real / free | model real / free | share "
+        "| pre-collision: steps | expert real / free | model real / free | share | traffic-free: model "
+        "abs resp | slope | lateral>=1 m: steps | share |",
+        "|---|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|",
+    ]
+    for s in summaries:
+        red = s["reducer"] if s["budget"] is None else f"{s['reducer']}@{s['budget']}"
+        cells = [red, s["track"], _f(s["ds"]), str(s["steps"])]
+        for group in ("slows", "pre_collision"):
+            g = s[group]
+            if g["steps"] == 0:
+                cells += ["0", "-", "-", "-"]
+                continue
+            cells += [str(g["steps"]), f"{_f(g['v_expert'])} / {_f(g['v_expert_free'])}",
+                      f"{_f(g['v_learner'])} / {_f(g['v_learner_free'])}", _f(g["share"], 2)]
+        cells += [_f(s["traffic_free"]["model_abs_response"], 2), _f(s["slope"], 2),
+                  str(s["lateral"]["steps"]), _f(s["lateral"]["share"], 2)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    d = sub.add_parser("drive", help="drive one (reducer, track) with the counterfactual probe")
+    d.add_argument("--reducer", default="all")
+    d.add_argument("--budget", type=int, default=None)
+    d.add_argument("--profile", default="default")
+    d.add_argument("--weights", default=None, help="weights directory (default: the shipped ones)")
+    d.add_argument("--track", default="long")
+    d.add_argument("--routes", default=None, help="comma-separated route ids (default: all)")
+    d.add_argument("--seed", type=int, default=0, help="seed offset (run r of tokenbench run uses r)")
+    d.add_argument("--threads", type=int, default=1)
+    d.add_argument("--out", type=Path, required=True, help="resumable record (JSON)")
+    t = sub.add_parser("table", help="summarise records")
+    t.add_argument("records", type=Path, nargs="+")
+    t.add_argument("--json", type=Path, default=None, help="also write the summaries here")
+    args = ap.parse_args(argv)
+    if args.cmd == "drive":
+        drive(args)
+        return
+    summaries = []
+    for path in args.records:
+        record = json.loads(path.read_text())
+        if record.get("format") != FORMAT:
+            raise SystemExit(f"{path} is not a {FORMAT} record")
+        summaries.append(summarise(record))
+    sys.stdout.write(table(summaries))
+    if args.json:
+        atomic_write_bytes(args.json, (json.dumps(summaries, indent=1) + "\n").encode())
+
+
+if __name__ == "__main__":
+    main()
