@@ -25,7 +25,10 @@ a record of another config is refused). `table` summarises records:
                       (holding a lane): the model's share of that shift, in the expert's direction
 
     python scripts/probe_vehicle_response.py drive --reducer all --track long --out DIR/all-long.json
-        [--budget 120] [--routes l01,l02] [--seed 0] [--weights W]
+        [--budget 120] [--routes l01,l02] [--seed 1] [--policy-seed 0] [--weights W]
+
+(`--seed 1 --policy-seed 0` drive the episodes of run 1 of reports/default-tracks, whose command was
+`tokenbench run ... --runs 3 --seed 0`: the driven episodes are those, the probe only adds the asks.)
     python scripts/probe_vehicle_response.py table DIR/*.json [--json summary.json]
 """
 
@@ -87,11 +90,11 @@ def drive(args: argparse.Namespace) -> None:
                            args.track)
     config = {"reducer": args.reducer, "budget": args.budget, "profile": args.profile,
               "weights": args.weights, "track": args.track, "seed": args.seed,
-              "routes": [r.id for r in routes]}
+              "policy_seed": args.policy_seed, "routes": [r.id for r in routes]}
     record = load_record(args.out, config)
     done = {r["route_id"] for r in record["routes"]}
     learner = build_model_policy(args.reducer, args.budget, profile=args.profile, weights=args.weights,
-                                 train_missing=False, seed=args.seed)
+                                 train_missing=False, seed=args.policy_seed)
     # the same model and seed: a stochastic reducer draws the same tokens for both copies each step
     learner_free = ModelPolicy(learner.model, seed=learner.seed, name=learner.name)
     policy = VehicleCounterfactualPolicy(learner, learner_free)
@@ -111,20 +114,23 @@ def drive(args: argparse.Namespace) -> None:
 
 
 # -- table --------------------------------------------------------------------------------------------
-def step_arrays(record: dict) -> dict[str, np.ndarray]:
-    """Every step of a record -> v, y [S, 4] (PLANS order) and pre_collision [S] bool."""
-    v, y, pre = [], [], []
+def step_arrays(record: dict, scenarios: dict[str, str] | None = None) -> dict[str, np.ndarray]:
+    """Every step of a record -> v, y [S, 4] (PLANS order), pre_collision [S] bool and scenario [S]
+    (the route's scenario from `scenarios`, route id -> name; "" where not given)."""
+    v, y, pre, scen = [], [], [], []
     window = int(round(PRE_COLLISION_S * POLICY_HZ))
     for route in record["routes"]:
         steps = route["steps"]
         result = route["result"]
         crashed = result["termination"] == "collision" and result["infractions"]["collision_vehicle"] > 0
+        name = (scenarios or {}).get(route["route_id"], "")
         for i, s in enumerate(steps):
             v.append(s["v"])
             y.append(s["y"])
             pre.append(crashed and i >= len(steps) - window)
+            scen.append(name)
     return {"v": np.asarray(v, np.float64).reshape(-1, 4), "y": np.asarray(y, np.float64).reshape(-1, 4),
-            "pre_collision": np.asarray(pre, bool)}
+            "pre_collision": np.asarray(pre, bool), "scenario": np.asarray(scen, dtype=object)}
 
 
 def _means(v: np.ndarray, mask: np.ndarray) -> dict:
@@ -139,8 +145,9 @@ def _means(v: np.ndarray, mask: np.ndarray) -> dict:
             "response_model": float(resp_model), "response_expert": float(resp_expert), "share": float(share)}
 
 
-def summarise(record: dict) -> dict:
-    a = step_arrays(record)
+def summarise(record: dict, scenarios: dict[str, str] | None = None) -> dict:
+    """One record's summary (module docstring); `scenarios` (route id -> scenario) adds "by_scenario"."""
+    a = step_arrays(record, scenarios)
     v, y = a["v"], a["y"]
     resp_expert = v[:, 3] - v[:, 2]
     resp_model = v[:, 1] - v[:, 0]
@@ -159,6 +166,8 @@ def summarise(record: dict) -> dict:
         "vehicle_collisions": int(collisions),
         "steps": len(v),
         "slows": _means(v, resp_expert >= SLOWS_MPS),
+        "by_scenario": {name: _means(v, (resp_expert >= SLOWS_MPS) & (a["scenario"] == name))
+                        for name in sorted(set(a["scenario"]) - {""})},
         "pre_collision": _means(v, a["pre_collision"]),
         "traffic_free": {"steps": int(free.sum()),
                          "model_abs_response": float(np.abs(resp_model[free]).mean()) if free.any() else
@@ -200,6 +209,20 @@ def table(summaries: Sequence[dict]) -> str:
         cells += [_f(s["traffic_free"]["model_abs_response"], 2), _f(s["slope"], 2),
                   str(s["lateral"]["steps"]), _f(s["lateral"]["share"], 2)]
         lines.append("| " + " | ".join(cells) + " |")
+    names = sorted({name for s in summaries for name in s.get("by_scenario", {})})
+    if names:
+        lines += ["", "Steps where the traffic slows the expert by >= 2 m/s, by scenario: steps, expert "
+                  "real / free, model real / free, share.", "",
+                  "| reducer | track | " + " | ".join(names) + " |", "|---|---|" + "--:|" * len(names)]
+        for s in summaries:
+            red = s["reducer"] if s["budget"] is None else f"{s['reducer']}@{s['budget']}"
+            cells = [red, s["track"]]
+            for name in names:
+                g = s.get("by_scenario", {}).get(name, {"steps": 0})
+                cells.append("-" if g["steps"] == 0 else
+                             f"{g['steps']}: {_f(g['v_expert'])} / {_f(g['v_expert_free'])}, "
+                             f"{_f(g['v_learner'])} / {_f(g['v_learner_free'])}, {_f(g['share'], 2)}")
+            lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -213,7 +236,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     d.add_argument("--weights", default=None, help="weights directory (default: the shipped ones)")
     d.add_argument("--track", default="long")
     d.add_argument("--routes", default=None, help="comma-separated route ids (default: all)")
-    d.add_argument("--seed", type=int, default=0, help="seed offset (run r of tokenbench run uses r)")
+    d.add_argument("--seed", type=int, default=1,
+                   help="traffic seed offset (tokenbench run --seed 0's run r drives offset r; default 1)")
+    d.add_argument("--policy-seed", type=int, default=0,
+                   help="the model policy's seed (stochastic reducers' draws; tokenbench run's --seed)")
     d.add_argument("--threads", type=int, default=1)
     d.add_argument("--out", type=Path, required=True, help="resumable record (JSON)")
     t = sub.add_parser("table", help="summarise records")
@@ -223,12 +249,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.cmd == "drive":
         drive(args)
         return
+    from tokenbench.sim.tracks import load_track
+
     summaries = []
     for path in args.records:
         record = json.loads(path.read_text())
         if record.get("format") != FORMAT:
             raise SystemExit(f"{path} is not a {FORMAT} record")
-        summaries.append(summarise(record))
+        scenarios = {r.id: r.scenario for r in load_track(record["config"]["track"])}
+        summaries.append(summarise(record, scenarios))
     sys.stdout.write(table(summaries))
     if args.json:
         atomic_write_bytes(args.json, (json.dumps(summaries, indent=1) + "\n").encode())

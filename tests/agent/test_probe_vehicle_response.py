@@ -68,6 +68,12 @@ def test_summary_groups_and_shares(probe):
     assert s["lateral"] == {"steps": 1, "expert_abs_shift": 2.0, "share": -0.25}
     text = probe.table([s])
     assert "| all | tiny | 35.0 | 43 | 41 |" in text
+    assert "by_scenario" in s and s["by_scenario"] == {}  # no scenarios given
+    by = probe.summarise(record([route("a", [slowed, free, held]),
+                                 route("b", crash, termination="collision", vehicle_collisions=1)]),
+                         {"a": "freeway", "b": "intersection"})["by_scenario"]
+    assert by["freeway"]["steps"] == 1 and by["freeway"]["share"] == pytest.approx(0.25)
+    assert by["intersection"]["steps"] == 40 and by["intersection"]["share"] == 0.0
 
 
 def test_an_empty_group_is_reported_as_none(probe):
