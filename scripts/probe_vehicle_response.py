@@ -78,39 +78,49 @@ def load_record(path: Path, config: dict) -> dict:
     return record
 
 
-def drive(args: argparse.Namespace) -> None:
-    from tokenbench.agent import build_model_policy
-    from tokenbench.agent.policy import ModelPolicy
+def drive_probe(learner, learner_free, track: str, route_ids: list[str] | None, seed: int, out: Path,
+                config: dict) -> None:
+    """Drive `track`'s routes (or `route_ids`) at traffic seed offset `seed` with `learner`, asking
+    `learner_free` (a second instance of the same model) on the vehicle-free sensors; one record entry per
+    route in `out` (resumable; a record of another `config` is refused)."""
     from tokenbench.sim.counterfactual import VehicleCounterfactualPolicy
     from tokenbench.sim.episode import run_route
     from tokenbench.sim.tracks import load_track, select_routes
 
-    torch.set_num_threads(args.threads)
-    routes = select_routes(load_track(args.track), args.routes.split(",") if args.routes else None,
-                           args.track)
-    config = {"reducer": args.reducer, "budget": args.budget, "profile": args.profile,
-              "weights": args.weights, "track": args.track, "seed": args.seed,
-              "policy_seed": args.policy_seed, "routes": [r.id for r in routes]}
-    record = load_record(args.out, config)
+    routes = select_routes(load_track(track), route_ids, track)
+    config = {**config, "routes": [r.id for r in routes]}
+    record = load_record(out, config)
     done = {r["route_id"] for r in record["routes"]}
-    learner = build_model_policy(args.reducer, args.budget, profile=args.profile, weights=args.weights,
-                                 train_missing=False, seed=args.policy_seed)
-    # the same model and seed: a stochastic reducer draws the same tokens for both copies each step
-    learner_free = ModelPolicy(learner.model, seed=learner.seed, name=learner.name)
     policy = VehicleCounterfactualPolicy(learner, learner_free)
-    bar = tqdm(routes, desc=f"{learner.name} {args.track}", unit="route", initial=len(done))
+    bar = tqdm(routes, desc=f"{learner.name} {track}", unit="route", initial=len(done))
     for route in routes:
         if route.id in done:
             continue
-        result = run_route(route, policy, seed_offset=args.seed)
+        result = run_route(route, policy, seed_offset=seed)
         record["routes"].append({"route_id": route.id, "result": result.to_dict(),
                                  "steps": [step_row(p) for p in policy.log]})
-        atomic_write_bytes(args.out, (json.dumps(record) + "\n").encode())
+        atomic_write_bytes(out, (json.dumps(record) + "\n").encode())
         bar.update(1)
         bar.set_postfix(ds=f"{result.ds:.0f}")
     bar.close()
     record["complete"] = True
-    atomic_write_bytes(args.out, (json.dumps(record) + "\n").encode())
+    atomic_write_bytes(out, (json.dumps(record) + "\n").encode())
+
+
+def drive(args: argparse.Namespace) -> None:
+    from tokenbench.agent import build_model_policy
+    from tokenbench.agent.policy import ModelPolicy
+
+    torch.set_num_threads(args.threads)
+    config = {"reducer": args.reducer, "budget": args.budget, "profile": args.profile,
+              "weights": args.weights, "track": args.track, "seed": args.seed,
+              "policy_seed": args.policy_seed}
+    learner = build_model_policy(args.reducer, args.budget, profile=args.profile, weights=args.weights,
+                                 train_missing=False, seed=args.policy_seed)
+    # the same model and seed: a stochastic reducer draws the same tokens for both copies each step
+    learner_free = ModelPolicy(learner.model, seed=learner.seed, name=learner.name)
+    drive_probe(learner, learner_free, args.track, args.routes.split(",") if args.routes else None,
+                args.seed, args.out, config)
 
 
 # -- table --------------------------------------------------------------------------------------------

@@ -74,3 +74,14 @@ def test_bad_wiring_is_refused():
 
     with pytest.raises(ValueError, match="must not be privileged"):
         VehicleCounterfactualPolicy(Privileged(), StraightPolicy())
+
+
+def test_without_a_free_learner_and_with_kept_frames():
+    policy = VehicleCounterfactualPolicy(SeesVehicles(), keep_frames=True)
+    result = run_route(TINY["t13"], policy)
+    assert len(policy.log) == result.steps
+    assert all(p.learner_free is None for p in policy.log)
+    bev_free = np.stack([p.bev_free for p in policy.log])
+    assert bev_free.shape == (result.steps, 3, 64, 64) and not bev_free[:, 0].any()
+    assert all(p.rgb_free.shape == (128, 128, 3) and p.rgb_free.dtype == np.uint8 for p in policy.log)
+    assert VehicleCounterfactualPolicy(SeesVehicles(), SeesVehicles()).keep_frames is False
