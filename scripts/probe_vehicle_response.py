@@ -18,7 +18,8 @@ a record of another config is refused). `table` summarises records:
     slows >= 2        steps where the traffic slows the expert's plan by at least 2 m/s: their mean
                       v of each plan and the model's share of the expert's response (mean response
                       model / mean response expert; 1 = as much as the expert, 0 = none)
-    pre-collision     the last 3 s before each episode's vehicle collision, the same means
+    pre-collision     the last 3 s before each episode's vehicle collision, the same means (a share only
+                      where the expert's mean response there is at least 0.25 m/s)
     traffic-free      steps where the traffic moves the expert's plan by under 0.25 m/s: the model's
                       mean |response| there (what the vehicles move it by when they need not)
     lateral           steps where the traffic moves the expert's 2.5-s waypoint sideways by >= 1 m
@@ -150,7 +151,8 @@ def _means(v: np.ndarray, mask: np.ndarray) -> dict:
         return {"steps": 0}
     m = v[mask].mean(0)
     resp_model, resp_expert = m[1] - m[0], m[3] - m[2]
-    share = resp_model / resp_expert if abs(resp_expert) > 1e-9 else float("nan")
+    # a share of a response the expert barely has would be noise over a near-zero denominator
+    share = resp_model / resp_expert if abs(resp_expert) >= FREE_MPS else float("nan")
     return {"steps": n, **{f"v_{name}": float(m[k]) for k, name in enumerate(PLANS)},
             "response_model": float(resp_model), "response_expert": float(resp_expert), "share": float(share)}
 

@@ -105,3 +105,10 @@ def test_drive_writes_resumes_and_refuses_another_config(probe, tmp_path):
     summary = tmp_path / "s.json"
     probe.main(["table", str(out), "--json", str(summary)])
     assert json.loads(summary.read_text())[0]["routes"] == 1
+
+
+def test_no_share_of_a_response_the_expert_barely_has(probe):
+    crash = [probe.step_row(plans(i, (9.0, 9.5, 6.0, 6.1))) for i in range(30)]  # expert: 0.1 m/s
+    s = probe.summarise(record([route("b", crash, termination="collision", vehicle_collisions=1)]))
+    assert s["pre_collision"]["steps"] == 30 and math.isnan(s["pre_collision"]["share"])
+    assert s["pre_collision"]["response_model"] == pytest.approx(0.5)
