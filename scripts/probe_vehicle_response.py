@@ -31,6 +31,7 @@ a record of another config is refused). `table` summarises records:
 (`--seed 1 --policy-seed 0` drive the episodes of run 1 of reports/default-tracks, whose command was
 `tokenbench run ... --runs 3 --seed 0`: the driven episodes are those, the probe only adds the asks.)
     python scripts/probe_vehicle_response.py table DIR/*.json [--json summary.json]
+        [--check-against reports/default-tracks]   # are the driven episodes that report's?
 """
 
 from __future__ import annotations
@@ -238,6 +239,29 @@ def table(summaries: Sequence[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def check_against(records: Sequence[dict], report: Path) -> list[str]:
+    """Compare each record's episodes with the `tokenbench run` report's cell of the same reducer, track
+    and run (run r = seed offset r): one line per record; any differing route is named."""
+    cells = {}
+    for line in (report / "cells.jsonl").read_text().splitlines():
+        cell = json.loads(line)
+        reducer, track, run = cell["cell_id"].split("/")
+        cells[(reducer.split("@")[0], track, run)] = {r["route_id"]: r for r in cell["route_results"]}
+    lines = []
+    for record in records:
+        cfg = record["config"]
+        theirs = cells.get((cfg["reducer"], cfg["track"], f"run{cfg['seed']}"))
+        if theirs is None:
+            lines.append(f"{cfg['reducer']} {cfg['track']} seed {cfg['seed']}: no such cell in {report}")
+            continue
+        keys = ("ds", "steps", "termination")
+        differ = [r["route_id"] for r in record["routes"]
+                  if [r["result"][k] for k in keys] != [theirs.get(r["route_id"], {}).get(k) for k in keys]]
+        lines.append(f"{cfg['reducer']} {cfg['track']} run{cfg['seed']}: {len(record['routes'])} episodes, "
+                     + (f"differ: {', '.join(differ)}" if differ else "all equal (DS, steps, termination)"))
+    return lines
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -257,6 +281,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     t = sub.add_parser("table", help="summarise records")
     t.add_argument("records", type=Path, nargs="+")
     t.add_argument("--json", type=Path, default=None, help="also write the summaries here")
+    t.add_argument("--check-against", type=Path, default=None, metavar="REPORT",
+                   help="also compare the driven episodes with a `tokenbench run` report's cells")
     args = ap.parse_args(argv)
     if args.cmd == "drive":
         drive(args)
@@ -271,6 +297,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         scenarios = {r.id: r.scenario for r in load_track(record["config"]["track"])}
         summaries.append(summarise(record, scenarios))
     sys.stdout.write(table(summaries))
+    if args.check_against:
+        records = [json.loads(path.read_text()) for path in args.records]
+        sys.stdout.write("\n" + "\n".join(check_against(records, args.check_against)) + "\n")
     if args.json:
         atomic_write_bytes(args.json, (json.dumps(summaries, indent=1) + "\n").encode())
 

@@ -112,3 +112,22 @@ def test_no_share_of_a_response_the_expert_barely_has(probe):
     s = probe.summarise(record([route("b", crash, termination="collision", vehicle_collisions=1)]))
     assert s["pre_collision"]["steps"] == 30 and math.isnan(s["pre_collision"]["share"])
     assert s["pre_collision"]["response_model"] == pytest.approx(0.5)
+
+
+def test_check_against_a_run_report(probe, tmp_path):
+    def result(ds, steps=50, termination="collision"):
+        return {"ds": ds, "steps": steps, "termination": termination}
+
+    cell = {"cell_id": "all@600/tiny/run1", "route_results": [{"route_id": "a", **result(40.0)},
+                                                             {"route_id": "b", **result(60.0)}]}
+    (tmp_path / "cells.jsonl").write_text(json.dumps(cell) + "\n")
+    same = record([{"route_id": "a", "steps": [], "result": result(40.0)},
+                   {"route_id": "b", "steps": [], "result": result(60.0)}])
+    other = record([{"route_id": "a", "steps": [], "result": result(40.0)},
+                    {"route_id": "b", "steps": [], "result": result(60.0, steps=51)}])
+    missing = record([])
+    missing["config"] = {**missing["config"], "seed": 2}
+    lines = probe.check_against([same, other, missing], tmp_path)
+    assert lines[0] == "all tiny run1: 2 episodes, all equal (DS, steps, termination)"
+    assert lines[1] == "all tiny run1: 2 episodes, differ: b"
+    assert "no such cell" in lines[2]
