@@ -1,6 +1,6 @@
 """Does the model respond to the other vehicles? A closed-loop counterfactual probe.
 
-The README infers, from linear probes and a cell-coverage ablation, that the trained policy drives
+Session 19 inferred, from linear probes and a cell-coverage ablation, that the trained policy drives
 mainly from the road and its own speed and gets little from the other vehicles. This isolates it. The
 model drives a track (its own states, the episode unchanged); at every step
 `tokenbench.sim.counterfactual.VehicleCounterfactualPolicy` also asks a second copy of the model fed
@@ -27,11 +27,11 @@ a record of another config is refused). `table` summarises records:
 
     python scripts/probe_vehicle_response.py drive --reducer all --track long --out DIR/all-long.json
         [--budget 120] [--routes l01,l02] [--seed 1] [--policy-seed 0] [--weights W]
-
-(`--seed 1 --policy-seed 0` drive the episodes of run 1 of reports/default-tracks, whose command was
-`tokenbench run ... --runs 3 --seed 0`: the driven episodes are those, the probe only adds the asks.)
     python scripts/probe_vehicle_response.py table DIR/*.json [--json summary.json]
         [--check-against reports/default-tracks]   # are the driven episodes that report's?
+
+`--seed 1 --policy-seed 0` (the defaults) drive the episodes of run 1 of reports/default-tracks, whose
+command was `tokenbench run ... --runs 3 --seed 0`: the probe only adds its questions to them.
 """
 
 from __future__ import annotations
