@@ -26,6 +26,7 @@ would have to be trained into every stage for every reducer and every row rerun 
     python scripts/pilot_vehicle_twins.py train --out OUT --arm control|twins [--steps 600]
     python scripts/pilot_vehicle_twins.py drive --out OUT --arm A --track T [--runs 3] --json F
     python scripts/pilot_vehicle_twins.py probe --out OUT --arm A --track T --json F   # the vehicle probe
+    python scripts/pilot_vehicle_twins.py pairs --out OUT --arm A|shipped [--every 8]  # open loop, twin pairs
 
 Checkpoints (`OUT/arm-<arm>.safetensors`: projector, head, LLM) are safetensors with the arm, steps and
 the source weights' hash in their metadata; a finished one is never retrained or overwritten. `drive`
@@ -59,6 +60,7 @@ from tokenbench.sim.collect import CollectConfig, episode_plan, open_manifest  #
 from tokenbench.sim.counterfactual import VehicleCounterfactualPolicy  # noqa: E402
 from tokenbench.sim.episode import run_route  # noqa: E402
 from tokenbench.sim.noise import NoiseConfig  # noqa: E402
+from tokenbench.sim.spec import WAYPOINT_DT, WAYPOINTS  # noqa: E402
 from tokenbench.train.balance import sample_weights  # noqa: E402
 from tokenbench.train.checkpoints import load_prefixed, prefixed  # noqa: E402
 from tokenbench.train.collect import load_all  # noqa: E402
@@ -69,6 +71,7 @@ from tokenbench.train.weights_dirs import PACKAGED_WEIGHTS  # noqa: E402
 ARMS = ("control", "twins")
 PARTS = ("real", "free")
 THIRD_ROUND = 3  # the seed offsets a third DAgger round would take
+HORIZON_S = WAYPOINTS * WAYPOINT_DT
 
 
 def recipe_and_profile(name: str) -> tuple[Recipe, object]:
@@ -255,16 +258,61 @@ def probe(args: argparse.Namespace) -> None:
     module.drive_probe(*copies, args.track, routes(args), args.seed, args.json, config)
 
 
+@torch.inference_mode()
+def plan_speeds(model: DrivingMLLM, bank: FeatureBank, samples: SampleSet, batch: int = 32) -> torch.Tensor:
+    """The model's planned speed (last waypoint's forward distance / 2.5 s) for every sample [S]."""
+    out = []
+    for s in range(0, len(samples), batch):
+        idx = torch.arange(s, min(s + batch, len(samples)))
+        wp = model.forward_tokens(bank.window(samples.frame_index[idx]), samples.text_ids[idx],
+                                  samples.text_mask[idx])
+        out.append(wp[:, -1, 0] / HORIZON_S)
+    return torch.cat(out)
+
+
+def pairs(args: argparse.Namespace) -> None:
+    """Open loop on the twin pairs of every `--every`-th collected episode (training data of both arms):
+    where the labels say the traffic slows the expert by >= 2 m/s, how much does the model's plan on the
+    real frames lie below its plan on the vehicle-free twin? share = model / label difference."""
+    recipe, profile = recipe_and_profile(args.profile)
+    torch.set_num_threads(args.threads)
+    if args.arm == "shipped":
+        model = build_mllm(profile, "all", weights=args.weights).eval()
+    else:
+        model = load_arm(args)
+    speeds, labels = {}, {}
+    for part in PARTS:
+        dirs = data_dirs(args.out, part)
+        episodes = load_all(dirs)[:: args.every]
+        store = FrameStore.from_episodes(episodes)
+        bank = encode_store(model.encoder, store)
+        samples = SampleSet.build(store, profile.frames, profile.frame_stride, recipe.data.sample_stride,
+                                  model.tokenizer, profile.text_tokens)
+        speeds[part] = plan_speeds(model, bank, samples)
+        labels[part] = samples.target[:, -1, 0] / HORIZON_S
+    label_resp = labels["free"] - labels["real"]
+    model_resp = speeds["free"] - speeds["real"]
+    slows = label_resp >= 2.0
+    share = float(model_resp[slows].mean() / label_resp[slows].mean()) if slows.any() else float("nan")
+    means = {f"{who}_{part}": round(float(values[part][slows].mean()), 3)
+             for who, values in (("label", labels), ("model", speeds)) for part in PARTS}
+    row = {"arm": args.arm, "pairs": len(label_resp), "slows": int(slows.sum()), **means,
+           "share": round(share, 3)}
+    print(json.dumps({k: (None if isinstance(v, float) and v != v else v) for k, v in row.items()}))
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("command", choices=("collect", "train", "drive", "probe"))
+    ap.add_argument("command", choices=("collect", "train", "drive", "probe", "pairs"))
     ap.add_argument("--out", type=Path, required=True, help="the pilot's folder (data and arms)")
     ap.add_argument("--profile", default="default")
     ap.add_argument("--weights", type=Path, default=PACKAGED_WEIGHTS / "default",
                     help="the source weights (default: the shipped ones)")
     ap.add_argument("--shard", type=int, default=0)
     ap.add_argument("--shards", type=int, default=1)
-    ap.add_argument("--arm", choices=ARMS, default=None)
+    ap.add_argument("--arm", choices=(*ARMS, "shipped"), default=None,
+                    help="an arm; pairs also takes 'shipped' (the source model itself)")
+    ap.add_argument("--every", type=int, default=8, help="pairs: every k-th collected episode")
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--track", default="long")
@@ -277,9 +325,11 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"--shard {args.shard} must lie in [0, --shards {args.shards})")
     if args.command != "collect" and args.arm is None:
         raise SystemExit(f"{args.command} needs --arm ({' or '.join(ARMS)})")
+    if args.arm == "shipped" and args.command != "pairs":
+        raise SystemExit("--arm shipped is for pairs only (its drives: reports/default-tracks)")
     if args.command == "probe" and args.json is None:
         raise SystemExit("probe needs --json")
-    {"collect": collect, "train": train, "drive": drive, "probe": probe}[args.command](args)
+    {"collect": collect, "train": train, "drive": drive, "probe": probe, "pairs": pairs}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ def pilot(load_script):
     return load_script("pilot_vehicle_twins")
 
 
-def test_collect_train_drive_and_probe(pilot, tmp_path):
+def test_collect_train_drive_and_probe(pilot, tmp_path, capsys):
     data = write_synthetic_episodes(tmp_path / "data", episodes=4, steps=16)
     weights = ensure_trained(get_profile("smoke"), ["all"], "finetune", data_dir=data,
                              weights_dir=tmp_path / "w", progress=False)
@@ -56,6 +56,12 @@ def test_collect_train_drive_and_probe(pilot, tmp_path):
                 "--json", str(tmp_path / "probe.json")])
     probe = json.loads((tmp_path / "probe.json").read_text())
     assert probe["config"]["arm"] == "control" and len(probe["routes"][0]["steps"]) > 0
+
+    pilot.main(["pairs", *common, "--arm", "shipped", "--every", "1", "--threads", "1"])
+    row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert row["arm"] == "shipped" and row["pairs"] == int(meta["control"]["samples"])
+    with pytest.raises(SystemExit, match="pairs only"):
+        pilot.main(["drive", *common, "--arm", "shipped"])
 
 
 def test_an_arm_from_other_source_weights_is_refused(pilot, tmp_path):
