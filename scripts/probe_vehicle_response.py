@@ -175,6 +175,7 @@ def summarise(record: dict, scenarios: dict[str, str] | None = None) -> dict:
     collisions = sum(r["result"]["infractions"]["collision_vehicle"] for r in record["routes"])
     return {
         "reducer": cfg["reducer"], "budget": cfg["budget"], "track": cfg["track"], "seed": cfg["seed"],
+        "arm": cfg.get("arm", ""),  # a pilot's arm (scripts/pilot_vehicle_twins.py), "" otherwise
         "routes": len(record["routes"]), "ds": float(np.mean(ds)) if ds else float("nan"),
         "vehicle_collisions": int(collisions),
         "steps": len(v),
@@ -198,6 +199,12 @@ def _f(x: float, nd: int = 1) -> str:
     return "-" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
 
 
+def model_label(summary: dict) -> str:
+    """"all", "random@120", or "all [twins]" for a pilot arm."""
+    label = summary["reducer"] if summary["budget"] is None else f"{summary['reducer']}@{summary['budget']}"
+    return f"{label} [{summary['arm']}]" if summary.get("arm") else label
+
+
 def table(summaries: Sequence[dict]) -> str:
     lines = [
         "Planned speed (m/s, 2.5-s waypoint) of the model and the expert, on the real sensors / state and "
@@ -210,8 +217,7 @@ def table(summaries: Sequence[dict]) -> str:
         "|---|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|",
     ]
     for s in summaries:
-        red = s["reducer"] if s["budget"] is None else f"{s['reducer']}@{s['budget']}"
-        cells = [red, s["track"], _f(s["ds"]), str(s["steps"])]
+        cells = [model_label(s), s["track"], _f(s["ds"]), str(s["steps"])]
         for group in ("slows", "pre_collision"):
             g = s[group]
             if g["steps"] == 0:
@@ -228,8 +234,7 @@ def table(summaries: Sequence[dict]) -> str:
                   "real / free, model real / free, share.", "",
                   "| reducer | track | " + " | ".join(names) + " |", "|---|---|" + "--:|" * len(names)]
         for s in summaries:
-            red = s["reducer"] if s["budget"] is None else f"{s['reducer']}@{s['budget']}"
-            cells = [red, s["track"]]
+            cells = [model_label(s), s["track"]]
             for name in names:
                 g = s.get("by_scenario", {}).get(name, {"steps": 0})
                 cells.append("-" if g["steps"] == 0 else

@@ -105,6 +105,9 @@ def test_drive_writes_resumes_and_refuses_another_config(probe, tmp_path):
     summary = tmp_path / "s.json"
     probe.main(["table", str(out), "--json", str(summary)])
     assert json.loads(summary.read_text())[0]["routes"] == 1
+    armed = record([])
+    armed["config"] = {**armed["config"], "arm": "twins"}
+    assert "| all [twins] | tiny |" in probe.table([probe.summarise(armed)])
 
 
 def test_no_share_of_a_response_the_expert_barely_has(probe):
