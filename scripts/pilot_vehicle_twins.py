@@ -15,6 +15,12 @@ model) on the same new data, the same steps, batch and seed:
     twins     the same episodes plus their vehicle-free twins (each twin frame window is vehicle-free;
               its labels are the expert's in the vehicle-free state)
 
+and a learnability check that is no recipe candidate (session 21):
+
+    fit       the episodes and twins of `twins` less every `--every`-th episode, which it holds out,
+              trained longer (`--steps`): can the model learn the twins' difference at all, on the
+              pairs it trained on and on pairs it did not see?
+
 Data: the recipe's DAgger collection (48 episodes per track of tiny, short, long; no control noise),
 with the seed offsets a third round would take (102 + 2 x 3 cycles = 108). The optimiser is the
 recipe's DAgger round (AdamW, lr 1e-3, batch 16, balanced over instruction kinds) for `--steps`. Only
@@ -26,7 +32,7 @@ would have to be trained into every stage for every reducer and every row rerun 
     python scripts/pilot_vehicle_twins.py train --out OUT --arm control|twins [--steps 600]
     python scripts/pilot_vehicle_twins.py drive --out OUT --arm A --track T [--runs 3] --json F
     python scripts/pilot_vehicle_twins.py probe --out OUT --arm A --track T --json F   # the vehicle probe
-    python scripts/pilot_vehicle_twins.py pairs --out OUT --arm A|shipped [--every 8]  # open loop, twin pairs
+    python scripts/pilot_vehicle_twins.py pairs --out OUT --arm A|shipped [--every 8 --offset 0]  # open loop
 
 Checkpoints (`OUT/arm-<arm>.safetensors`: projector, head, LLM) are safetensors with the arm, steps and
 the source weights' hash in their metadata; a finished one is never retrained or overwritten. `drive`
@@ -68,7 +74,7 @@ from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_sto
 from tokenbench.train.recipe import Recipe  # noqa: E402
 from tokenbench.train.weights_dirs import PACKAGED_WEIGHTS  # noqa: E402
 
-ARMS = ("control", "twins")
+ARMS = ("control", "twins", "fit")
 PARTS = ("real", "free")
 THIRD_ROUND = 3  # the seed offsets a third DAgger round would take
 HORIZON_S = WAYPOINTS * WAYPOINT_DT
@@ -157,9 +163,19 @@ def arm_path(out: Path, arm: str) -> Path:
     return out / f"arm-{arm}.safetensors"
 
 
-def build_samples(model: DrivingMLLM, profile, recipe: Recipe,
-                  dirs: list[Path]) -> tuple[FeatureBank, SampleSet]:
-    store = FrameStore.from_episodes(load_all(dirs))
+def held_in(episodes: list, every: int) -> list:
+    """The episodes `fit` trains on: all but every `every`-th (`pairs --offset 0` reads those)."""
+    return [ep for i, ep in enumerate(episodes) if i % every]
+
+
+def build_samples(model: DrivingMLLM, profile, recipe: Recipe, dirs: list[Path],
+                  hold_out_every: int | None = None) -> tuple[FeatureBank, SampleSet]:
+    episodes = load_all(dirs)
+    if hold_out_every is not None:
+        episodes = held_in(episodes, hold_out_every)
+        if not episodes:
+            raise SystemExit(f"{dirs}: no episode is left after holding out every {hold_out_every}-th")
+    store = FrameStore.from_episodes(episodes)
     bank = encode_store(model.encoder, store, progress=True)
     samples = SampleSet.build(store, profile.frames, profile.frame_stride, recipe.data.sample_stride,
                               model.tokenizer, profile.text_tokens)
@@ -181,9 +197,10 @@ def train(args: argparse.Namespace) -> None:
             raise SystemExit(f"{args.out}: {have} {part} episodes, expected {want}: finish `collect` first")
     torch.set_num_threads(args.threads)
     model = build_mllm(profile, "all", weights=args.weights)
-    bank, samples = build_samples(model, profile, recipe, data_dirs(args.out, "real"))
-    if args.arm == "twins":
-        free_bank, free_samples = build_samples(model, profile, recipe, data_dirs(args.out, "free"))
+    hold_out = args.every if args.arm == "fit" else None
+    bank, samples = build_samples(model, profile, recipe, data_dirs(args.out, "real"), hold_out)
+    if args.arm in ("twins", "fit"):
+        free_bank, free_samples = build_samples(model, profile, recipe, data_dirs(args.out, "free"), hold_out)
         samples = SampleSet.concat(samples, free_samples, len(bank))
         bank = FeatureBank.concat(bank, free_bank)
     optim = replace(recipe.dagger.optim, steps=args.steps)
@@ -193,7 +210,8 @@ def train(args: argparse.Namespace) -> None:
     tensors = {**prefixed(model.projector, "projector"), **prefixed(model.head, "head"),
                **prefixed(model.llm, "llm")}
     meta = {"arm": args.arm, "steps": str(args.steps), "samples": str(len(samples)),
-            "source_all_token": source_hash(args.weights), "seconds": f"{time.perf_counter() - start:.0f}"}
+            "source_all_token": source_hash(args.weights), "seconds": f"{time.perf_counter() - start:.0f}",
+            **({"held_out_every": str(args.every)} if hold_out else {})}
     with atomic_path(path) as tmp:
         save_file({k: v.detach().contiguous().clone() for k, v in tensors.items()}, tmp, metadata=meta)
     atomic_write_bytes(path.with_suffix(".json"), (json.dumps({**meta, "fit": fit.to_dict()}, indent=1)
@@ -271,7 +289,8 @@ def plan_speeds(model: DrivingMLLM, bank: FeatureBank, samples: SampleSet, batch
 
 
 def pairs(args: argparse.Namespace) -> None:
-    """Open loop on the twin pairs of every `--every`-th collected episode (training data of both arms):
+    """Open loop on the twin pairs of every `--every`-th collected episode from `--offset` (with offset 0:
+    training data of `control` and `twins`, held out from `fit`; any other offset: training data of all):
     where the labels say the traffic slows the expert by >= 2 m/s, how much does the model's plan on the
     real frames lie below its plan on the vehicle-free twin? share = model / label difference."""
     recipe, profile = recipe_and_profile(args.profile)
@@ -283,7 +302,9 @@ def pairs(args: argparse.Namespace) -> None:
     speeds, labels = {}, {}
     for part in PARTS:
         dirs = data_dirs(args.out, part)
-        episodes = load_all(dirs)[:: args.every]
+        episodes = load_all(dirs)[args.offset :: args.every]
+        if not episodes:
+            raise SystemExit(f"{dirs}: no episode at --offset {args.offset} --every {args.every}")
         store = FrameStore.from_episodes(episodes)
         bank = encode_store(model.encoder, store)
         samples = SampleSet.build(store, profile.frames, profile.frame_stride, recipe.data.sample_stride,
@@ -296,8 +317,8 @@ def pairs(args: argparse.Namespace) -> None:
     share = float(model_resp[slows].mean() / label_resp[slows].mean()) if slows.any() else float("nan")
     means = {f"{who}_{part}": round(float(values[part][slows].mean()), 3)
              for who, values in (("label", labels), ("model", speeds)) for part in PARTS}
-    row = {"arm": args.arm, "pairs": len(label_resp), "slows": int(slows.sum()), **means,
-           "share": round(share, 3)}
+    row = {"arm": args.arm, "every": args.every, "offset": args.offset, "pairs": len(label_resp),
+           "slows": int(slows.sum()), **means, "share": round(share, 3)}
     print(json.dumps({k: (None if isinstance(v, float) and v != v else v) for k, v in row.items()}))
 
 
@@ -312,7 +333,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--shards", type=int, default=1)
     ap.add_argument("--arm", choices=(*ARMS, "shipped"), default=None,
                     help="an arm; pairs also takes 'shipped' (the source model itself)")
-    ap.add_argument("--every", type=int, default=8, help="pairs: every k-th collected episode")
+    ap.add_argument("--every", type=int, default=8,
+                    help="pairs: every k-th collected episode; train --arm fit: holds those out")
+    ap.add_argument("--offset", type=int, default=0, help="pairs: the first of those episodes")
     ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--track", default="long")
@@ -327,6 +350,11 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"{args.command} needs --arm ({' or '.join(ARMS)})")
     if args.arm == "shipped" and args.command != "pairs":
         raise SystemExit("--arm shipped is for pairs only (its drives: reports/default-tracks)")
+    if args.every < 1 or not 0 <= args.offset < args.every:
+        raise SystemExit(f"--every {args.every} / --offset {args.offset}: "
+                         "need every >= 1 and 0 <= offset < every")
+    if args.command == "train" and args.arm == "fit" and args.every < 2:
+        raise SystemExit("train --arm fit holds out every --every-th episode: --every must be >= 2")
     if args.command == "probe" and args.json is None:
         raise SystemExit("probe needs --json")
     {"collect": collect, "train": train, "drive": drive, "probe": probe, "pairs": pairs}[args.command](args)

@@ -60,6 +60,12 @@ def test_collect_train_drive_and_probe(pilot, tmp_path, capsys):
     pilot.main(["pairs", *common, "--arm", "shipped", "--every", "1", "--threads", "1"])
     row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert row["arm"] == "shipped" and row["pairs"] == int(meta["control"]["samples"])
+    with pytest.raises(SystemExit, match="no episode at --offset 1"):  # the one episode is index 0
+        pilot.main(["pairs", *common, "--arm", "twins", "--every", "2", "--offset", "1"])
+    with pytest.raises(SystemExit, match="every must be >= 2"):
+        pilot.main(["train", *common, "--arm", "fit", "--every", "1"])
+    with pytest.raises(SystemExit, match="no episode is left"):  # fit holds out index 0, the only one
+        pilot.main(["train", *common, "--arm", "fit", "--every", "2", "--steps", "2", "--threads", "1"])
     with pytest.raises(SystemExit, match="pairs only"):
         pilot.main(["drive", *common, "--arm", "shipped"])
 
@@ -73,3 +79,9 @@ def test_an_arm_from_other_source_weights_is_refused(pilot, tmp_path):
     save_file({"x": torch.zeros(1)}, str(out / "arm-control.safetensors"), metadata={"source_all_token": "z"})
     with pytest.raises(SystemExit, match="another all-token model"):
         pilot.main(["drive", "--weights", str(weights), "--out", str(out), "--arm", "control"])
+
+
+def test_fit_holds_out_what_pairs_reads_at_offset_0(pilot):
+    episodes = list(range(10))
+    assert pilot.held_in(episodes, 4) == [1, 2, 3, 5, 6, 7, 9]
+    assert not set(pilot.held_in(episodes, 4)) & set(episodes[0::4])  # disjoint from `pairs --offset 0`
