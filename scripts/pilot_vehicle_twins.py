@@ -29,7 +29,7 @@ so both arms may forget; the comparison is between the arms. A pilot, not the re
 would have to be trained into every stage for every reducer and every row rerun to be adopted.
 
     python scripts/pilot_vehicle_twins.py collect --out OUT [--shard 0 --shards 2]   # one per process
-    python scripts/pilot_vehicle_twins.py train --out OUT --arm control|twins [--steps 600]
+    python scripts/pilot_vehicle_twins.py train --out OUT --arm control|twins|fit [--steps 600] [--every 8]
     python scripts/pilot_vehicle_twins.py drive --out OUT --arm A --track T [--runs 3] --json F
     python scripts/pilot_vehicle_twins.py probe --out OUT --arm A --track T --json F   # the vehicle probe
     python scripts/pilot_vehicle_twins.py pairs --out OUT --arm A|shipped [--every 8 --offset 0]  # open loop
