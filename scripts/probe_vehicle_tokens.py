@@ -1,0 +1,233 @@
+"""Is the traffic's slow-down in the frozen tokens? A linear probe on the vehicle-twins pilot's pairs.
+
+The `fit` arm of `scripts/pilot_vehicle_twins.py` trained stage 2's parts (projector, LLM, head) on
+real windows and their vehicle-free twins for 1,800 steps and still reproduced only 0.15 of the
+expert's slow-down for the traffic on held-out pairs. This asks where the limit sits: a ridge
+regression from the frozen encoder's tokens of the real window to that slow-down, fitted on the
+pilot's own pairs. If a linear read-out finds the slow-down, the encoder carries it and the limit is
+in the trained parts, their loss or their training; if not, the encoder is the first suspect (a
+non-linear reader, like the LLM, could still find more; a low score does not prove it absent).
+
+    target y     the expert's planned speed on the vehicle-free twin less on the real window (the last
+                 waypoint's forward distance / 2.5 s, m/s; `pilot_vehicle_twins.py pairs`' labels)
+    features     the tokens [K*N*D] of the window's newest K frames, standardised on the fitting
+                 samples: of the real window (K = 1, K = T), and of the vehicle-free twin (K = T), the
+                 control: what the road and the ego speed alone predict, for no vehicle is in it
+    split        by episode (a twin keeps its original's index): test = every `every`-th from the
+                 first (the `fit` arm's held-out episodes), validation = every `every`-th from the
+                 `every // 2 + 1`-th (picks the penalty), fitting = the rest
+    scores       on test: R^2 of y, and the share where y >= 2 m/s (mean prediction / mean y, what
+                 `pairs` reports for a model; selecting on the label attenuates both alike)
+
+    python scripts/probe_vehicle_tokens.py --out PILOT_OUT [--weights W] [--json F]
+    python scripts/probe_vehicle_tokens.py --table F            # the markdown table of a record
+
+PILOT_OUT is a `pilot_vehicle_twins.py collect` folder; the default weights are the shipped ones,
+whose encoder every model of the suite shares (its tokens are a property of those weights).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+
+from tokenbench.atomic import atomic_write_bytes  # noqa: E402
+from tokenbench.model.build import build_mllm  # noqa: E402
+from tokenbench.profiles import get_profile  # noqa: E402
+from tokenbench.sim.spec import WAYPOINT_DT, WAYPOINTS  # noqa: E402
+from tokenbench.train.collect import load_all  # noqa: E402
+from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store  # noqa: E402
+from tokenbench.train.recipe import Recipe  # noqa: E402
+from tokenbench.train.weights_dirs import PACKAGED_WEIGHTS  # noqa: E402
+
+HORIZON_S = WAYPOINTS * WAYPOINT_DT
+SPLITS = ("fit", "val", "test")
+PARTS = ("real", "free")
+SLOW_M_S = 2.0  # the pairs where the traffic slows the expert by at least this much (as `pairs`)
+# Penalties relative to the fitting sample count: a standardised feature's squared norm is about n,
+# so alpha = n penalises a weight as much as one feature's whole fit; a wide grid, edges flagged.
+ALPHA_OVER_N = tuple(10.0 ** (k / 2) for k in range(-6, 7))
+
+
+def split_episodes(count: int, every: int) -> dict[str, list[int]]:
+    """Episode indices of each split: test from 0 and validation from every // 2, each every `every`-th."""
+    if every < 3:
+        raise SystemExit(f"--every must be >= 3 (a test, a validation and a fitting episode), not {every}")
+    val_offset = every // 2
+    test = list(range(0, count, every))
+    val = list(range(val_offset, count, every))
+    fit = [i for i in range(count) if i % every not in (0, val_offset)]
+    if not (test and val and fit):
+        raise SystemExit(f"{count} episodes are too few to split with --every {every}")
+    return {"fit": fit, "val": val, "test": test}
+
+
+def newest_frames(bank: FeatureBank, frame_index: Tensor, frames: int) -> Tensor:
+    """frame_index [S, T] -> the tokens of each window's newest `frames` frames, flat [S, frames*N*D]."""
+    if not 1 <= frames <= frame_index.shape[1]:
+        raise ValueError(f"frames must be in 1..{frame_index.shape[1]}, not {frames}")
+    return bank.window(frame_index[:, -frames:]).tokens.flatten(1)
+
+
+def ridge_path(x_fit: Tensor, y_fit: Tensor, x_evals: list[Tensor],
+               alphas: list[float]) -> list[list[Tensor]]:
+    """Ridge predictions for every penalty: [alpha][eval set] -> [S_eval].
+
+    x_fit [n, p] and y_fit [n]; features are standardised on x_fit. One eigendecomposition serves every
+    penalty: of the p x p Gram matrix when p <= n, else of the n x n kernel (the dual form), so a
+    38,400-feature window costs an n x n problem."""
+    mean, std = x_fit.mean(0), x_fit.std(0).clamp(min=1e-6)
+    z = ((x_fit - mean) / std).double()
+    zs = [((x - mean) / std).double() for x in x_evals]
+    yc = (y_fit - y_fit.mean()).double()
+    n, p = z.shape
+    if p <= n:
+        s, v = torch.linalg.eigh(z.T @ z)
+        proj = v.T @ (z.T @ yc)  # [p]
+        weights = [v @ (proj / (s + a)) for a in alphas]
+    else:
+        s, u = torch.linalg.eigh(z @ z.T)
+        proj = u.T @ yc  # [n]
+        weights = [z.T @ (u @ (proj / (s + a))) for a in alphas]
+    return [[(x @ w + float(y_fit.mean())).float() for x in zs] for w in weights]
+
+
+def r2(pred: Tensor, y: Tensor) -> float:
+    sst = float(((y - y.mean()) ** 2).sum())
+    return float("nan") if sst <= 0 else 1.0 - float(((pred - y) ** 2).sum()) / sst
+
+
+def rounded(value: float) -> float | None:
+    """4 decimals, and None for nan (JSON has no nan)."""
+    return None if math.isnan(value) else round(value, 4)
+
+
+def share(pred: Tensor, y: Tensor, threshold: float = SLOW_M_S) -> float:
+    """Mean prediction over mean label where the label is >= threshold (nan where none is)."""
+    slows = y >= threshold
+    return float(pred[slows].mean() / y[slows].mean()) if slows.any() else float("nan")
+
+
+class Split(NamedTuple):
+    """One split's encoded frames and samples, for the real windows and their twins (index for index).
+    (A NamedTuple, not a dataclass: the scripts are loaded from their files, outside sys.modules.)"""
+
+    banks: dict[str, FeatureBank]
+    frame_index: dict[str, Tensor]
+    y: Tensor  # [S] the labels' slow-down, m/s
+
+
+def encode_split(model, profile, recipe: Recipe, episodes: dict[str, list], index: list[int]) -> Split:
+    banks, frame_index, speed = {}, {}, {}
+    for part in PARTS:
+        chosen = [episodes[part][i] for i in index]
+        store = FrameStore.from_episodes(chosen)
+        banks[part] = encode_store(model.encoder, store, progress=True)
+        samples = SampleSet.build(store, profile.frames, profile.frame_stride, recipe.data.sample_stride,
+                                  model.tokenizer, profile.text_tokens)
+        frame_index[part] = samples.frame_index
+        speed[part] = samples.target[:, -1, 0] / HORIZON_S
+    if not torch.equal(frame_index["real"], frame_index["free"]):
+        raise SystemExit("the real and vehicle-free samples do not align index for index")
+    return Split(banks, frame_index, speed["free"] - speed["real"])
+
+
+def load_pairs(out: Path) -> dict[str, list]:
+    """Every collected episode and its twin, in the same order; refuses folders whose ids disagree."""
+    episodes = {}
+    for part in PARTS:
+        dirs = sorted((out / "data").glob(f"shard*/{part}/*"))
+        if not dirs:
+            raise SystemExit(f"{out}/data has no {part} episodes: run `pilot_vehicle_twins.py collect` first")
+        episodes[part] = load_all(dirs)
+    ids = {part: [(ep.meta.get("id"), ep.steps) for ep in eps] for part, eps in episodes.items()}
+    if ids["real"] != ids["free"]:
+        raise SystemExit(f"{out}: the real and vehicle-free episodes differ in ids or lengths")
+    return episodes
+
+
+def feature_sets(frames: int) -> dict[str, tuple[str, int]]:
+    """name -> (part, newest frames read)."""
+    return {"real, last frame": ("real", 1), "real, window": ("real", frames),
+            "free, window": ("free", frames)}
+
+
+def probe(out: Path, weights: Path, profile_name: str, every: int, threads: int) -> dict:
+    torch.set_num_threads(threads)
+    profile = get_profile(profile_name)
+    recipe = Recipe.for_profile(profile)
+    model = build_mllm(profile, "all", weights=weights).eval()
+    episodes = load_pairs(out)
+    index = split_episodes(len(episodes["real"]), every)
+    splits = {name: encode_split(model, profile, recipe, episodes, index[name]) for name in SPLITS}
+    del episodes
+    rows = []
+    for name, (part, frames) in feature_sets(profile.frames).items():
+        start = time.perf_counter()
+        x = {s: newest_frames(splits[s].banks[part], splits[s].frame_index[part], frames) for s in SPLITS}
+        n = x["fit"].shape[0]
+        alphas = [a * n for a in ALPHA_OVER_N]
+        preds = ridge_path(x["fit"], splits["fit"].y, [x["val"], x["test"]], alphas)
+        val_r2 = [r2(p[0], splits["val"].y) for p in preds]
+        best = max(range(len(alphas)), key=lambda i: -math.inf if math.isnan(val_r2[i]) else val_r2[i])
+        test_pred, y = preds[best][1], splits["test"].y
+        rows.append({"features": name, "part": part, "frames": frames, "dims": int(x["fit"].shape[1]),
+                     "alpha_over_n": ALPHA_OVER_N[best], "alpha_at_grid_edge": best in (0, len(alphas) - 1),
+                     "val_r2": rounded(val_r2[best]), "test_r2": rounded(r2(test_pred, y)),
+                     "test_share": rounded(share(test_pred, y)),
+                     "seconds": round(time.perf_counter() - start, 1)})
+        print(json.dumps(rows[-1]), flush=True)
+    counts = {s: {"episodes": len(index[s]), "samples": len(splits[s].y),
+                  "slows": int((splits[s].y >= SLOW_M_S).sum())} for s in SPLITS}
+    return {"out": str(out), "weights": str(weights), "profile": profile_name, "every": every,
+            "slow_m_s": SLOW_M_S, "splits": counts, "rows": rows}
+
+
+def table(record: dict) -> str:
+    test = record["splits"]["test"]
+    lines = [f"Test: {test['episodes']} episodes, {test['samples']} pairs, {test['slows']} where the traffic "
+             f"slows the expert by >= {record['slow_m_s']} m/s.", "",
+             "| features | dims | penalty / n | R² val | R² test | share test |", "|---|--:|--:|--:|--:|--:|"]
+    for r in record["rows"]:
+        edge = " (grid edge)" if r["alpha_at_grid_edge"] else ""
+        scores = " | ".join("n/a" if r[k] is None else f"{r[k]:.3f}"
+                            for k in ("val_r2", "test_r2", "test_share"))
+        lines.append(f"| {r['features']} | {r['dims']} | {r['alpha_over_n']:.3g}{edge} | {scores} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, help="a `pilot_vehicle_twins.py collect` folder")
+    ap.add_argument("--weights", type=Path, default=PACKAGED_WEIGHTS / "default")
+    ap.add_argument("--profile", default="default")
+    ap.add_argument("--every", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", type=Path, default=None, help="write the record here (never overwritten)")
+    ap.add_argument("--table", type=Path, default=None, help="print the table of this record and stop")
+    args = ap.parse_args(argv)
+    if args.table is not None:
+        print(table(json.loads(args.table.read_text())), end="")
+        return
+    if args.out is None:
+        ap.error("--out is required unless --table is given")
+    if args.json is not None and args.json.exists():
+        raise SystemExit(f"{args.json} exists: a finished record is never overwritten")
+    record = probe(args.out, args.weights, args.profile, args.every, args.threads)
+    if args.json is not None:
+        atomic_write_bytes(args.json, (json.dumps(record, indent=1) + "\n").encode())
+    print(table(record), end="")
+
+
+if __name__ == "__main__":
+    main()
