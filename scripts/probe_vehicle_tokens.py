@@ -124,7 +124,12 @@ class Split(NamedTuple):
 
     banks: dict[str, FeatureBank]
     frame_index: dict[str, Tensor]
-    y: Tensor  # [S] the labels' slow-down, m/s
+    speed: dict[str, Tensor]  # [S] the expert's planned speed (m/s) in each part
+
+    @property
+    def y(self) -> Tensor:
+        """[S] the labels' slow-down for the traffic: the twin's planned speed less the real one's."""
+        return self.speed["free"] - self.speed["real"]
 
 
 def encode_split(model, profile, recipe: Recipe, episodes: dict[str, list], index: list[int]) -> Split:
@@ -139,7 +144,7 @@ def encode_split(model, profile, recipe: Recipe, episodes: dict[str, list], inde
         speed[part] = samples.target[:, -1, 0] / HORIZON_S
     if not torch.equal(frame_index["real"], frame_index["free"]):
         raise SystemExit("the real and vehicle-free samples do not align index for index")
-    return Split(banks, frame_index, speed["free"] - speed["real"])
+    return Split(banks, frame_index, speed)
 
 
 def load_pairs(out: Path) -> dict[str, list]:
@@ -162,7 +167,79 @@ def feature_sets(frames: int) -> dict[str, tuple[str, int]]:
             "free, window": ("free", frames)}
 
 
-def probe(out: Path, weights: Path, profile_name: str, every: int, threads: int) -> dict:
+def best_penalty(val_r2: list[float]) -> int:
+    return max(range(len(val_r2)), key=lambda i: -math.inf if math.isnan(val_r2[i]) else val_r2[i])
+
+
+def direct_rows(splits: dict[str, Split], frames: int) -> list[dict]:
+    """The slow-down y regressed on one part's tokens (the design of question.txt)."""
+    rows = []
+    for name, (part, k) in feature_sets(frames).items():
+        start = time.perf_counter()
+        x = {s: newest_frames(splits[s].banks[part], splits[s].frame_index[part], k) for s in SPLITS}
+        n = x["fit"].shape[0]
+        alphas = [a * n for a in ALPHA_OVER_N]
+        preds = ridge_path(x["fit"], splits["fit"].y, [x["val"], x["test"]], alphas)
+        val_r2 = [r2(p[0], splits["val"].y) for p in preds]
+        best = best_penalty(val_r2)
+        test_pred, y = preds[best][1], splits["test"].y
+        rows.append({"features": name, "part": part, "frames": k, "dims": int(x["fit"].shape[1]),
+                     "alpha_over_n": ALPHA_OVER_N[best], "alpha_at_grid_edge": best in (0, len(alphas) - 1),
+                     "val_r2": rounded(val_r2[best]), "test_r2": rounded(r2(test_pred, y)),
+                     "test_share": rounded(share(test_pred, y)),
+                     "seconds": round(time.perf_counter() - start, 1)})
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+PAIRED_READERS = {  # name -> (parts fitted on, newest frames read)
+    "twins-trained, last frame": (PARTS, 1),
+    "twins-trained, last 2 frames": (PARTS, 2),
+    "real-trained, last frame": (("real",), 1),
+}
+
+
+def paired_rows(splits: dict[str, Split]) -> list[dict]:
+    """A linear reader of the expert's planned speed, fitted on the real windows and (twins-trained)
+    their twins, as the pilot's arms are trained; scored like `pairs` scores a model: its plan on the
+    vehicle-free twin less its plan on the real window, against the labels' slow-down y."""
+    rows = []
+    for name, (parts, k) in PAIRED_READERS.items():
+        start = time.perf_counter()
+        x = {(s, part): newest_frames(splits[s].banks[part], splits[s].frame_index[part], k)
+             for s in SPLITS for part in PARTS}
+        x_fit = torch.cat([x["fit", part] for part in parts])
+        y_fit = torch.cat([splits["fit"].speed[part] for part in parts])
+        alphas = [a * x_fit.shape[0] for a in ALPHA_OVER_N]
+        evals = [x["val", part] for part in parts] + [x["test", part] for part in PARTS]
+        preds = ridge_path(x_fit, y_fit, evals, alphas)
+        del x, x_fit
+        y_val = torch.cat([splits["val"].speed[part] for part in parts])
+        val_r2 = [r2(torch.cat(p[: len(parts)]), y_val) for p in preds]
+        best = best_penalty(val_r2)
+        real, free = preds[best][len(parts):]
+        test, y = splits["test"], splits["test"].y
+        rows.append({"reader": name, "parts": list(parts), "frames": k, "dims": int(evals[0].shape[1]),
+                     "alpha_over_n": ALPHA_OVER_N[best], "alpha_at_grid_edge": best in (0, len(alphas) - 1),
+                     "val_speed_r2": rounded(val_r2[best]),
+                     "test_speed_r2_real": rounded(r2(real, test.speed["real"])),
+                     "test_speed_r2_free": rounded(r2(free, test.speed["free"])),
+                     "test_pair_r2": rounded(r2(free - real, y)),
+                     "test_share": rounded(share(free - real, y)),
+                     "test_mean_real": rounded(float(real[y >= SLOW_M_S].mean())),
+                     "test_mean_free": rounded(float(free[y >= SLOW_M_S].mean())),
+                     "seconds": round(time.perf_counter() - start, 1)})
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+DESIGNS = ("direct", "paired")
+
+
+def probe(out: Path, weights: Path, profile_name: str, every: int, threads: int,
+          design: str = "direct") -> dict:
+    if design not in DESIGNS:
+        raise ValueError(f"unknown design {design!r} (choose {', '.join(DESIGNS)})")
     torch.set_num_threads(threads)
     profile = get_profile(profile_name)
     recipe = Recipe.for_profile(profile)
@@ -171,38 +248,42 @@ def probe(out: Path, weights: Path, profile_name: str, every: int, threads: int)
     index = split_episodes(len(episodes["real"]), every)
     splits = {name: encode_split(model, profile, recipe, episodes, index[name]) for name in SPLITS}
     del episodes
-    rows = []
-    for name, (part, frames) in feature_sets(profile.frames).items():
-        start = time.perf_counter()
-        x = {s: newest_frames(splits[s].banks[part], splits[s].frame_index[part], frames) for s in SPLITS}
-        n = x["fit"].shape[0]
-        alphas = [a * n for a in ALPHA_OVER_N]
-        preds = ridge_path(x["fit"], splits["fit"].y, [x["val"], x["test"]], alphas)
-        val_r2 = [r2(p[0], splits["val"].y) for p in preds]
-        best = max(range(len(alphas)), key=lambda i: -math.inf if math.isnan(val_r2[i]) else val_r2[i])
-        test_pred, y = preds[best][1], splits["test"].y
-        rows.append({"features": name, "part": part, "frames": frames, "dims": int(x["fit"].shape[1]),
-                     "alpha_over_n": ALPHA_OVER_N[best], "alpha_at_grid_edge": best in (0, len(alphas) - 1),
-                     "val_r2": rounded(val_r2[best]), "test_r2": rounded(r2(test_pred, y)),
-                     "test_share": rounded(share(test_pred, y)),
-                     "seconds": round(time.perf_counter() - start, 1)})
-        print(json.dumps(rows[-1]), flush=True)
+    rows = direct_rows(splits, profile.frames) if design == "direct" else paired_rows(splits)
     counts = {s: {"episodes": len(index[s]), "samples": len(splits[s].y),
                   "slows": int((splits[s].y >= SLOW_M_S).sum())} for s in SPLITS}
+    test = splits["test"]
+    slows = test.y >= SLOW_M_S
+    labels = {f"label_{part}": rounded(float(test.speed[part][slows].mean())) for part in PARTS}
     return {"out": str(out), "weights": str(weights), "profile": profile_name, "every": every,
-            "slow_m_s": SLOW_M_S, "splits": counts, "rows": rows}
+            "design": design, "slow_m_s": SLOW_M_S, "splits": counts, "test_slows_labels": labels,
+            "rows": rows}
+
+
+def cells(row: dict, keys: tuple[str, ...]) -> str:
+    return " | ".join("n/a" if row[k] is None else f"{row[k]:.3f}" for k in keys)
 
 
 def table(record: dict) -> str:
+    """Markdown: one row per feature set (direct) or per reader (paired)."""
     test = record["splits"]["test"]
     lines = [f"Test: {test['episodes']} episodes, {test['samples']} pairs, {test['slows']} where the traffic "
-             f"slows the expert by >= {record['slow_m_s']} m/s.", "",
-             "| features | dims | penalty / n | R² val | R² test | share test |", "|---|--:|--:|--:|--:|--:|"]
+             f"slows the expert by >= {record['slow_m_s']} m/s.", ""]
+    if record.get("design", "direct") == "direct":
+        lines += ["| features | dims | penalty / n | R² val | R² test | share test |",
+                  "|---|--:|--:|--:|--:|--:|"]
+        keys, name = ("val_r2", "test_r2", "test_share"), "features"
+    else:
+        lines += ["| reader | dims | penalty / n | speed R² val | speed R² test (real / free) | pair R² test "
+                  "| share test |", "|---|--:|--:|--:|--:|--:|--:|"]
+        keys, name = ("val_speed_r2", "test_speed_r2_real", "test_speed_r2_free", "test_pair_r2",
+                      "test_share"), "reader"
     for r in record["rows"]:
         edge = " (grid edge)" if r["alpha_at_grid_edge"] else ""
-        scores = " | ".join("n/a" if r[k] is None else f"{r[k]:.3f}"
-                            for k in ("val_r2", "test_r2", "test_share"))
-        lines.append(f"| {r['features']} | {r['dims']} | {r['alpha_over_n']:.3g}{edge} | {scores} |")
+        scores = cells(r, keys)
+        if name == "reader":  # the two test speed R² in one cell
+            parts = scores.split(" | ")
+            scores = " | ".join([parts[0], f"{parts[1]} / {parts[2]}", *parts[3:]])
+        lines.append(f"| {r[name]} | {r['dims']} | {r['alpha_over_n']:.3g}{edge} | {scores} |")
     return "\n".join(lines) + "\n"
 
 
@@ -213,6 +294,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--profile", default="default")
     ap.add_argument("--every", type=int, default=8)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--design", choices=DESIGNS, default="direct",
+                    help="direct: y from one part's tokens; paired: a speed reader scored on the pairs")
     ap.add_argument("--json", type=Path, default=None, help="write the record here (never overwritten)")
     ap.add_argument("--table", type=Path, default=None, help="print the table of this record and stop")
     args = ap.parse_args(argv)
@@ -223,7 +306,7 @@ def main(argv: list[str] | None = None) -> None:
         ap.error("--out is required unless --table is given")
     if args.json is not None and args.json.exists():
         raise SystemExit(f"{args.json} exists: a finished record is never overwritten")
-    record = probe(args.out, args.weights, args.profile, args.every, args.threads)
+    record = probe(args.out, args.weights, args.profile, args.every, args.threads, args.design)
     if args.json is not None:
         atomic_write_bytes(args.json, (json.dumps(record, indent=1) + "\n").encode())
     print(table(record), end="")

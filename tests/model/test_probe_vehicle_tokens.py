@@ -79,6 +79,31 @@ def test_newest_frames_reads_the_last_frames_of_each_window(probe):
         probe.newest_frames(bank, index, 4)
 
 
+def synthetic_split(probe, samples, gen):
+    """A Split whose expert speed is linear in the newest frame's tokens, in both parts (N = 2, D = 3)."""
+    from tokenbench.train.data import FeatureBank
+
+    w = torch.tensor([1.0, -1.0, 0.5, 2.0, 0.0, 1.5])
+    banks, speed = {}, {}
+    index = torch.arange(2 * samples).reshape(samples, 2)  # each sample its own two frames
+    for part in probe.PARTS:
+        tokens = torch.randn(2 * samples, 2, 3, generator=gen).half()
+        banks[part] = FeatureBank(tokens, torch.zeros(2 * samples, 2), torch.zeros(2 * samples, 2, 1).half())
+        speed[part] = tokens[index[:, -1]].float().flatten(1) @ w + 10.0
+    return probe.Split(banks, {part: index for part in probe.PARTS}, speed)
+
+
+def test_a_paired_linear_reader_of_a_linear_speed_reproduces_the_slow_down(probe):
+    gen = torch.Generator().manual_seed(2)
+    splits = {name: synthetic_split(probe, n, gen) for name, n in (("fit", 300), ("val", 100), ("test", 200))}
+    rows = {r["reader"]: r for r in probe.paired_rows(splits)}
+    assert list(rows) == list(probe.PAIRED_READERS)
+    for name in ("twins-trained, last frame", "real-trained, last frame"):  # the map is the same in both
+        assert rows[name]["test_pair_r2"] > 0.99 and rows[name]["test_share"] == pytest.approx(1.0, abs=0.02)
+    assert rows["twins-trained, last 2 frames"]["dims"] == 12
+    assert rows["real-trained, last frame"]["dims"] == 6
+
+
 def test_a_smoke_run_writes_a_record_and_refuses_misaligned_twins(probe, tmp_path, capsys):
     data = write_synthetic_episodes(tmp_path / "train", episodes=4, steps=16)
     weights = ensure_trained(get_profile("smoke"), ["all"], "finetune", data_dir=data,
@@ -100,6 +125,14 @@ def test_a_smoke_run_writes_a_record_and_refuses_misaligned_twins(probe, tmp_pat
         probe.main(args)
     probe.main(["--table", str(record)])
     assert "share test" in capsys.readouterr().out
+
+    paired = tmp_path / "paired.json"
+    probe.main([*args[:-1], str(paired), "--design", "paired"])
+    result = json.loads(paired.read_text())
+    assert result["design"] == "paired"
+    assert [r["reader"] for r in result["rows"]] == list(probe.PAIRED_READERS)
+    assert result["rows"][0]["test_speed_r2_real"] is not None  # the speed varies; the pairs do not (y = 0)
+    assert "| twins-trained, last frame |" in capsys.readouterr().out
 
     shutil.rmtree(out / "data" / "shard0" / "free")
     write_synthetic_episodes(out / "data" / "shard0" / "free" / "tiny", episodes=6, steps=12, seed=4)
