@@ -292,7 +292,8 @@ def pairs(args: argparse.Namespace) -> None:
     """Open loop on the twin pairs of every `--every`-th collected episode from `--offset` (with offset 0:
     training data of `control` and `twins`, held out from `fit`; any other offset: training data of all):
     where the labels say the traffic slows the expert by >= 2 m/s, how much does the model's plan on the
-    real frames lie below its plan on the vehicle-free twin? share = model / label difference."""
+    real frames lie below its plan on the vehicle-free twin? share = model / label difference; pair_r2:
+    the R^2 of the model's difference against the labels' over every pair (added in session 22)."""
     recipe, profile = recipe_and_profile(args.profile)
     torch.set_num_threads(args.threads)
     if args.arm == "shipped":
@@ -315,10 +316,13 @@ def pairs(args: argparse.Namespace) -> None:
     model_resp = speeds["free"] - speeds["real"]
     slows = label_resp >= 2.0
     share = float(model_resp[slows].mean() / label_resp[slows].mean()) if slows.any() else float("nan")
+    sst = float(((label_resp - label_resp.mean()) ** 2).sum())  # pair R^2 as probe_vehicle_tokens scores it
+    pair_r2 = 1.0 - float(((model_resp - label_resp) ** 2).sum()) / sst if sst > 0 else float("nan")
     means = {f"{who}_{part}": round(float(values[part][slows].mean()), 3)
              for who, values in (("label", labels), ("model", speeds)) for part in PARTS}
     row = {"arm": args.arm, "every": args.every, "offset": args.offset, "pairs": len(label_resp),
-           "slows": int(slows.sum()), **means, "share": round(share, 3)}
+           "slows": int(slows.sum()), **means, "share": round(share, 3),
+           "pair_r2": round(pair_r2, 3)}
     print(json.dumps({k: (None if isinstance(v, float) and v != v else v) for k, v in row.items()}))
 
 
