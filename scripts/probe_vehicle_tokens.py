@@ -19,7 +19,13 @@ non-linear reader, like the LLM, could still find more; a low score does not pro
     scores       on test: R^2 of y, and the share where y >= 2 m/s (mean prediction / mean y, what
                  `pairs` reports for a model; selecting on the label attenuates both alike)
 
-    python scripts/probe_vehicle_tokens.py --out PILOT_OUT [--weights W] [--json F]
+    paired       (`--design paired`) a ridge of the expert's planned speed, fitted on real windows and
+                 their twins (as the pilot's arms are trained) or on real windows alone, scored as
+                 `pairs` scores a model: reader(twin) - reader(real) against y
+    loss         (`--design loss`) the paired design's twins-trained last-frame reader, fitted by Adam
+                 in squared and in absolute error: does stage 2's l1 loss hold it back?
+
+    python scripts/probe_vehicle_tokens.py --out PILOT_OUT [--design direct|paired|loss] [--json F]
     python scripts/probe_vehicle_tokens.py --table F            # the markdown table of a record
 
 PILOT_OUT is a `pilot_vehicle_twins.py collect` folder; the default weights are the shipped ones,
@@ -233,7 +239,81 @@ def paired_rows(splits: dict[str, Split]) -> list[dict]:
     return rows
 
 
-DESIGNS = ("direct", "paired")
+# The loss check (question-loss.txt): one linear reader, fitted by one optimiser, in two losses.
+LOSSES = ("l2", "l1")
+LOSS_DECAYS = (0.0, 1e-5, 1e-4, 1e-3, 1e-2)
+LOSS_STEPS = 1500
+LOSS_LR = 1e-2
+
+
+def reader_loss(pred: Tensor, y: Tensor, loss: str) -> Tensor:
+    if loss not in LOSSES:
+        raise ValueError(f"unknown loss {loss!r} (choose {', '.join(LOSSES)})")
+    err = pred - y
+    return (err**2).mean() if loss == "l2" else err.abs().mean()
+
+
+def fit_linear(z: Tensor, y: Tensor, loss: str, decay: float, steps: int = LOSS_STEPS,
+               lr: float = LOSS_LR) -> tuple[Tensor, Tensor]:
+    """A linear reader y ~ z w + b by full-batch Adam (cosine to 0) from w = 0, b = mean(y); the loss
+    plus decay * |w|^2. z [n, p] standardised, y [n] -> (w [p], b [])."""
+    w = torch.zeros(z.shape[1], requires_grad=True)
+    b = y.mean().clone().requires_grad_(True)
+    opt = torch.optim.Adam([w, b], lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    for _ in range(steps):
+        objective = reader_loss(z @ w + b, y, loss) + decay * (w**2).sum()
+        opt.zero_grad()
+        objective.backward()
+        opt.step()
+        schedule.step()
+    return w.detach(), b.detach()
+
+
+def loss_rows(splits: dict[str, Split]) -> list[dict]:
+    """The paired design's twins-trained last-frame reader, fitted by `fit_linear` in each loss."""
+    from tqdm import tqdm
+
+    x = {(s, part): newest_frames(splits[s].banks[part], splits[s].frame_index[part], 1)
+         for s in SPLITS for part in PARTS}
+    x_fit = torch.cat([x["fit", part] for part in PARTS])
+    mean, std = x_fit.mean(0), x_fit.std(0).clamp(min=1e-6)
+    z = {key: (value - mean) / std for key, value in x.items()}
+    z_fit = (x_fit - mean) / std
+    del x, x_fit
+    y_fit = torch.cat([splits["fit"].speed[part] for part in PARTS])
+    z_val = torch.cat([z["val", part] for part in PARTS])
+    y_val = torch.cat([splits["val"].speed[part] for part in PARTS])
+    test, y = splits["test"], splits["test"].y
+    rows = []
+    bar = tqdm(total=len(LOSSES) * len(LOSS_DECAYS), desc="linear readers")
+    for loss in LOSSES:
+        start = time.perf_counter()
+        fits, val = [], []
+        for decay in LOSS_DECAYS:
+            w, b = fit_linear(z_fit, y_fit, loss, decay)
+            fits.append((w, b))
+            val.append(float(reader_loss(z_val @ w + b, y_val, loss)))
+            bar.update()
+        best = min(range(len(val)), key=lambda i: val[i])
+        w, b = fits[best]
+        real, free = z["test", "real"] @ w + b, z["test", "free"] @ w + b
+        rows.append({"reader": f"{loss}, twins-trained, last frame", "loss": loss, "dims": int(w.shape[0]),
+                     "decay": LOSS_DECAYS[best], "decay_at_grid_edge": best in (0, len(val) - 1),
+                     "val_loss": round(val[best], 4),
+                     "test_speed_r2_real": rounded(r2(real, test.speed["real"])),
+                     "test_speed_r2_free": rounded(r2(free, test.speed["free"])),
+                     "test_pair_r2": rounded(r2(free - real, y)),
+                     "test_share": rounded(share(free - real, y)),
+                     "test_mean_real": rounded(float(real[y >= SLOW_M_S].mean())),
+                     "test_mean_free": rounded(float(free[y >= SLOW_M_S].mean())),
+                     "seconds": round(time.perf_counter() - start, 1)})
+        print(json.dumps(rows[-1]), flush=True)
+    bar.close()
+    return rows
+
+
+DESIGNS = ("direct", "paired", "loss")
 
 
 def probe(out: Path, weights: Path, profile_name: str, every: int, threads: int,
@@ -248,7 +328,8 @@ def probe(out: Path, weights: Path, profile_name: str, every: int, threads: int,
     index = split_episodes(len(episodes["real"]), every)
     splits = {name: encode_split(model, profile, recipe, episodes, index[name]) for name in SPLITS}
     del episodes
-    rows = direct_rows(splits, profile.frames) if design == "direct" else paired_rows(splits)
+    rows = {"direct": lambda: direct_rows(splits, profile.frames), "paired": lambda: paired_rows(splits),
+            "loss": lambda: loss_rows(splits)}[design]()
     counts = {s: {"episodes": len(index[s]), "samples": len(splits[s].y),
                   "slows": int((splits[s].y >= SLOW_M_S).sum())} for s in SPLITS}
     test = splits["test"]
@@ -272,6 +353,16 @@ def table(record: dict) -> str:
         lines += ["| features | dims | penalty / n | R² val | R² test | share test |",
                   "|---|--:|--:|--:|--:|--:|"]
         keys, name = ("val_r2", "test_r2", "test_share"), "features"
+    elif record["design"] == "loss":
+        lines += ["| reader | dims | decay | val loss | speed R² test (real / free) | pair R² test "
+                  "| share test |", "|---|--:|--:|--:|--:|--:|--:|"]
+        for r in record["rows"]:
+            edge = " (grid edge)" if r["decay_at_grid_edge"] else ""
+            scores = cells(r, ("test_speed_r2_real", "test_speed_r2_free", "test_pair_r2", "test_share"))
+            real, free, rest = scores.split(" | ", 2)
+            lines.append(f"| {r['reader']} | {r['dims']} | {r['decay']:g}{edge} | {r['val_loss']:.3f} "
+                         f"| {real} / {free} | {rest} |")
+        return "\n".join(lines) + "\n"
     else:
         lines += ["| reader | dims | penalty / n | speed R² val | speed R² test (real / free) | pair R² test "
                   "| share test |", "|---|--:|--:|--:|--:|--:|--:|"]
@@ -295,7 +386,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--every", type=int, default=8)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--design", choices=DESIGNS, default="direct",
-                    help="direct: y from one part's tokens; paired: a speed reader scored on the pairs")
+                    help="direct: y from one part's tokens; paired: a speed reader scored on the pairs; "
+                         "loss: one linear reader in l2 and in l1")
     ap.add_argument("--json", type=Path, default=None, help="write the record here (never overwritten)")
     ap.add_argument("--table", type=Path, default=None, help="print the table of this record and stop")
     args = ap.parse_args(argv)

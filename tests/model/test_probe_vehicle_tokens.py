@@ -104,6 +104,32 @@ def test_a_paired_linear_reader_of_a_linear_speed_reproduces_the_slow_down(probe
     assert rows["real-trained, last frame"]["dims"] == 6
 
 
+def test_fit_linear_recovers_a_planted_map_and_l1_fits_the_median(probe):
+    gen = torch.Generator().manual_seed(3)
+    z = torch.randn(400, 4, generator=gen)
+    y = z @ torch.tensor([1.0, -0.5, 0.0, 2.0]) + 5.0
+    for loss in probe.LOSSES:
+        w, b = probe.fit_linear(z, y, loss, 0.0, steps=600, lr=0.05)
+        assert probe.r2(z @ w + b, y) > 0.99
+    # no signal in z: y is 0 in 70 % of the samples and 10 in the rest; l2 fits the mean, l1 the median
+    z = torch.randn(1000, 2, generator=gen) * 1e-3
+    y = torch.where(torch.arange(1000) < 700, 0.0, 10.0)
+    _, b2 = probe.fit_linear(z, y, "l2", 1.0, steps=600, lr=0.05)
+    _, b1 = probe.fit_linear(z, y, "l1", 1.0, steps=600, lr=0.05)
+    assert float(b2) == pytest.approx(3.0, abs=0.1) and abs(float(b1)) < 0.2
+    with pytest.raises(ValueError, match="unknown loss"):
+        probe.reader_loss(y, y, "huber")
+
+
+def test_the_loss_design_fits_both_losses_on_one_reader(probe):
+    gen = torch.Generator().manual_seed(4)
+    splits = {name: synthetic_split(probe, n, gen) for name, n in (("fit", 300), ("val", 100), ("test", 200))}
+    rows = probe.loss_rows(splits)
+    assert [r["loss"] for r in rows] == list(probe.LOSSES) and {r["dims"] for r in rows} == {6}
+    for row in rows:  # a linear speed in both parts: either loss reproduces the slow-down
+        assert row["test_pair_r2"] > 0.95 and row["test_share"] == pytest.approx(1.0, abs=0.05)
+
+
 def test_a_smoke_run_writes_a_record_and_refuses_misaligned_twins(probe, tmp_path, capsys):
     data = write_synthetic_episodes(tmp_path / "train", episodes=4, steps=16)
     weights = ensure_trained(get_profile("smoke"), ["all"], "finetune", data_dir=data,
@@ -133,6 +159,9 @@ def test_a_smoke_run_writes_a_record_and_refuses_misaligned_twins(probe, tmp_pat
     assert [r["reader"] for r in result["rows"]] == list(probe.PAIRED_READERS)
     assert result["rows"][0]["test_speed_r2_real"] is not None  # the speed varies; the pairs do not (y = 0)
     assert "| twins-trained, last frame |" in capsys.readouterr().out
+
+    probe.main([*args[:-1], str(tmp_path / "loss.json"), "--design", "loss"])
+    assert "| l1, twins-trained, last frame |" in capsys.readouterr().out
 
     shutil.rmtree(out / "data" / "shard0" / "free")
     write_synthetic_episodes(out / "data" / "shard0" / "free" / "tiny", episodes=6, steps=12, seed=4)
