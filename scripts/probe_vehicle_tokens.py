@@ -7,6 +7,7 @@ regression from the frozen encoder's tokens of the real window to that slow-down
 pilot's own pairs. If a linear read-out finds the slow-down, the encoder carries it and the limit is
 in the trained parts, their loss or their training; if not, the encoder is the first suspect (a
 non-linear reader, like the LLM, could still find more; a low score does not prove it absent).
+Three designs share the data and the split; the default, `--design direct`:
 
     target y     the expert's planned speed on the vehicle-free twin less on the real window (the last
                  waypoint's forward distance / 2.5 s, m/s; `pilot_vehicle_twins.py pairs`' labels)
