@@ -199,6 +199,16 @@ def direct_rows(splits: dict[str, Split], frames: int) -> list[dict]:
     return rows
 
 
+def pair_scores(real: Tensor, free: Tensor, test: Split) -> dict:
+    """A speed reader's test scores from its predictions on the real windows and on their twins [S]."""
+    y, slows = test.y, test.y >= SLOW_M_S
+    return {"test_speed_r2_real": rounded(r2(real, test.speed["real"])),
+            "test_speed_r2_free": rounded(r2(free, test.speed["free"])),
+            "test_pair_r2": rounded(r2(free - real, y)), "test_share": rounded(share(free - real, y)),
+            "test_mean_real": rounded(float(real[slows].mean())),
+            "test_mean_free": rounded(float(free[slows].mean()))}
+
+
 PAIRED_READERS = {  # name -> (parts fitted on, newest frames read)
     "twins-trained, last frame": (PARTS, 1),
     "twins-trained, last 2 frames": (PARTS, 2),
@@ -225,16 +235,11 @@ def paired_rows(splits: dict[str, Split]) -> list[dict]:
         val_r2 = [r2(torch.cat(p[: len(parts)]), y_val) for p in preds]
         best = best_penalty(val_r2)
         real, free = preds[best][len(parts):]
-        test, y = splits["test"], splits["test"].y
+        test = splits["test"]
         rows.append({"reader": name, "parts": list(parts), "frames": k, "dims": int(evals[0].shape[1]),
                      "alpha_over_n": ALPHA_OVER_N[best], "alpha_at_grid_edge": best in (0, len(alphas) - 1),
                      "val_speed_r2": rounded(val_r2[best]),
-                     "test_speed_r2_real": rounded(r2(real, test.speed["real"])),
-                     "test_speed_r2_free": rounded(r2(free, test.speed["free"])),
-                     "test_pair_r2": rounded(r2(free - real, y)),
-                     "test_share": rounded(share(free - real, y)),
-                     "test_mean_real": rounded(float(real[y >= SLOW_M_S].mean())),
-                     "test_mean_free": rounded(float(free[y >= SLOW_M_S].mean())),
+                     **pair_scores(real, free, test),
                      "seconds": round(time.perf_counter() - start, 1)})
         print(json.dumps(rows[-1]), flush=True)
     return rows
@@ -285,7 +290,7 @@ def loss_rows(splits: dict[str, Split]) -> list[dict]:
     y_fit = torch.cat([splits["fit"].speed[part] for part in PARTS])
     z_val = torch.cat([z["val", part] for part in PARTS])
     y_val = torch.cat([splits["val"].speed[part] for part in PARTS])
-    test, y = splits["test"], splits["test"].y
+    test = splits["test"]
     rows = []
     bar = tqdm(total=len(LOSSES) * len(LOSS_DECAYS), desc="linear readers")
     for loss in LOSSES:
@@ -302,12 +307,7 @@ def loss_rows(splits: dict[str, Split]) -> list[dict]:
         rows.append({"reader": f"{loss}, twins-trained, last frame", "loss": loss, "dims": int(w.shape[0]),
                      "decay": LOSS_DECAYS[best], "decay_at_grid_edge": best in (0, len(val) - 1),
                      "val_loss": round(val[best], 4),
-                     "test_speed_r2_real": rounded(r2(real, test.speed["real"])),
-                     "test_speed_r2_free": rounded(r2(free, test.speed["free"])),
-                     "test_pair_r2": rounded(r2(free - real, y)),
-                     "test_share": rounded(share(free - real, y)),
-                     "test_mean_real": rounded(float(real[y >= SLOW_M_S].mean())),
-                     "test_mean_free": rounded(float(free[y >= SLOW_M_S].mean())),
+                     **pair_scores(real, free, test),
                      "seconds": round(time.perf_counter() - start, 1)})
         print(json.dumps(rows[-1]), flush=True)
     bar.close()
