@@ -36,6 +36,7 @@ whose encoder every model of the suite shares (its tokens are a property of thos
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import math
 import os
@@ -51,15 +52,24 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 from tokenbench.atomic import atomic_write_bytes  # noqa: E402
 from tokenbench.model.build import build_mllm  # noqa: E402
 from tokenbench.profiles import get_profile  # noqa: E402
-from tokenbench.sim.spec import WAYPOINT_DT, WAYPOINTS  # noqa: E402
 from tokenbench.train.collect import load_all  # noqa: E402
 from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store  # noqa: E402
 from tokenbench.train.recipe import Recipe  # noqa: E402
 from tokenbench.train.weights_dirs import PACKAGED_WEIGHTS  # noqa: E402
 
-HORIZON_S = WAYPOINTS * WAYPOINT_DT
+
+def load_pilot():
+    """scripts/pilot_vehicle_twins.py, whose folder layout and labels this probe reads (no package)."""
+    spec = importlib.util.spec_from_file_location("pilot_vehicle_twins",
+                                                  Path(__file__).with_name("pilot_vehicle_twins.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+PILOT = load_pilot()
+PARTS = PILOT.PARTS
 SPLITS = ("fit", "val", "test")
-PARTS = ("real", "free")
 SLOW_M_S = 2.0  # the pairs where the traffic slows the expert by at least this much (as `pairs`)
 # Penalties relative to the fitting sample count: a standardised feature's squared norm is about n,
 # so alpha = n penalises a weight as much as one feature's whole fit; a wide grid, edges flagged.
@@ -148,7 +158,7 @@ def encode_split(model, profile, recipe: Recipe, episodes: dict[str, list], inde
         samples = SampleSet.build(store, profile.frames, profile.frame_stride, recipe.data.sample_stride,
                                   model.tokenizer, profile.text_tokens)
         frame_index[part] = samples.frame_index
-        speed[part] = samples.target[:, -1, 0] / HORIZON_S
+        speed[part] = samples.target[:, -1, 0] / PILOT.HORIZON_S
     if not torch.equal(frame_index["real"], frame_index["free"]):
         raise SystemExit("the real and vehicle-free samples do not align index for index")
     return Split(banks, frame_index, speed)
@@ -158,7 +168,7 @@ def load_pairs(out: Path) -> dict[str, list]:
     """Every collected episode and its twin, in the same order; refuses folders whose ids disagree."""
     episodes = {}
     for part in PARTS:
-        dirs = sorted((out / "data").glob(f"shard*/{part}/*"))
+        dirs = PILOT.data_dirs(out, part)
         if not dirs:
             raise SystemExit(f"{out}/data has no {part} episodes: run `pilot_vehicle_twins.py collect` first")
         episodes[part] = load_all(dirs)
@@ -329,8 +339,12 @@ def probe(out: Path, weights: Path, profile_name: str, every: int, threads: int,
     index = split_episodes(len(episodes["real"]), every)
     splits = {name: encode_split(model, profile, recipe, episodes, index[name]) for name in SPLITS}
     del episodes
-    rows = {"direct": lambda: direct_rows(splits, profile.frames), "paired": lambda: paired_rows(splits),
-            "loss": lambda: loss_rows(splits)}[design]()
+    if design == "direct":
+        rows = direct_rows(splits, profile.frames)
+    elif design == "paired":
+        rows = paired_rows(splits)
+    else:
+        rows = loss_rows(splits)
     counts = {s: {"episodes": len(index[s]), "samples": len(splits[s].y),
                   "slows": int((splits[s].y >= SLOW_M_S).sum())} for s in SPLITS}
     test = splits["test"]

@@ -60,7 +60,7 @@ def test_collect_train_drive_and_probe(pilot, tmp_path, capsys):
     pilot.main(["pairs", *common, "--arm", "shipped", "--every", "1", "--threads", "1"])
     row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert row["arm"] == "shipped" and row["pairs"] == int(meta["control"]["samples"])
-    assert "pair_r2" in row  # nan (None) or a number: synthetic twins need not differ
+    assert row["pair_r2"] is None or row["pair_r2"] <= 1.0  # None (nan) where the labels do not differ
     with pytest.raises(SystemExit, match="no episode at --offset 1"):  # the one episode is index 0
         pilot.main(["pairs", *common, "--arm", "twins", "--every", "2", "--offset", "1"])
     with pytest.raises(SystemExit, match="every must be >= 2"):
