@@ -4,7 +4,7 @@ Every recipe pilot so far (docs/model.md "Recipe history") was judged against on
 shipped recipe, so a difference of a few DS could be the training's own noise. This pilot refits the
 last DAgger round of a trained model, from the same start (round R-1's weights), on the same data, for
 the same 1,200 steps, with recipe fields overridden (`--set seed=1`: only the batch draw differs, a
-replicate that measures that noise; `--set lateral_weight=3`: a lever), then adapts the chosen reducers
+replicate that measures that noise; `--set lateral_weight=3` or `--set all_token_loss=l2`: a lever), then adapts the chosen reducers
 (stage 3, the same recipe with the same overrides) and drives them closed loop. The data, the encoder,
 behaviour cloning and rounds 1..R-1 are the source's, untouched.
 
@@ -76,7 +76,7 @@ from tokenbench.train.trainer import Trainer, torch_threads, with_reducer  # noq
 # Recipe fields a refit of the last round may override: how the last round and stage 3 are fitted.
 # Anything else (the data, the encoder, the DAgger collection, the rounds) would make the copied
 # checkpoints and the data folders not the ones the overridden recipe describes.
-REFITTABLE = ("seed", "lateral_weight", "balance", "dagger.optim", "adapt")
+REFITTABLE = ("seed", "lateral_weight", "all_token_loss", "balance", "dagger.optim", "adapt")
 # What stage 3 reads of the recipe (a --stage3-only refit may override these).
 STAGE3 = ("seed", "lateral_weight", "balance", "adapt")
 # In the refit's config hashes and its drive records: the name of this script's first version (a

@@ -849,9 +849,9 @@ def test_refit_last_round_pilot_refits_only_the_last_round(trained, load_script,
 
 def test_refit_overrides_are_parsed_and_limited(load_script):
     module = load_script("pilot_refit_last_round")
-    overrides = module.parse_overrides(["seed=1", "dagger.optim.lr=2e-3", "balance=sqrt"])
-    assert overrides == {"seed": 1, "dagger": {"optim": {"lr": 0.002}}, "balance": "sqrt"}
-    assert module.label(overrides) == "seed=1,dagger.optim.lr=0.002,balance=sqrt"
+    overrides = module.parse_overrides(["seed=1", "dagger.optim.lr=2e-3", "balance=sqrt", "all_token_loss=l2"])
+    assert overrides == {"seed": 1, "dagger": {"optim": {"lr": 0.002}}, "balance": "sqrt", "all_token_loss": "l2"}
+    assert module.label(overrides) == "seed=1,dagger.optim.lr=0.002,balance=sqrt,all_token_loss=l2"
     for bad in (["data.episodes=3"], ["dagger.episodes=3"], ["seed"]):
         with pytest.raises(SystemExit):
             module.parse_overrides(bad)
@@ -903,15 +903,15 @@ def test_lateral_weight_weights_the_lateral_error_and_enters_the_hashes():
     import torch.nn.functional as F
 
     from tokenbench.train.hashes import adapt_hash, all_token_hash, behaviour_cloning_hash
-    from tokenbench.train.objective import waypoint_l1
+    from tokenbench.train.objective import waypoint_loss
     from tokenbench.train.trainer import with_reducer
 
     pred, target = torch.randn(4, 10, 2), torch.randn(4, 10, 2)
-    assert torch.equal(waypoint_l1(pred, target), F.l1_loss(pred, target))
+    assert torch.equal(waypoint_loss(pred, target), F.l1_loss(pred, target))
     err = (pred - target).abs()
-    assert torch.allclose(waypoint_l1(pred, target, 3.0), (err[..., 0] + 3 * err[..., 1]).mean() / 2)
+    assert torch.allclose(waypoint_loss(pred, target, 3.0), (err[..., 0] + 3 * err[..., 1]).mean() / 2)
     with pytest.raises(ValueError, match="lateral_weight"):
-        waypoint_l1(pred, target, -1.0)
+        waypoint_loss(pred, target, -1.0)
     model = build_mllm(P, "all", seed=0)
     recipe = Recipe.for_profile(P)
     weighted = dataclasses.replace(recipe, lateral_weight=3.0)
@@ -919,6 +919,60 @@ def test_lateral_weight_weights_the_lateral_error_and_enters_the_hashes():
     assert all_token_hash(model, weighted) != all_token_hash(model, recipe)
     red = with_reducer(model, "random", P.budget, 0)
     assert adapt_hash(red, weighted) != adapt_hash(red, recipe)
+
+
+def test_squared_waypoint_loss_is_the_mse_and_enters_stage_2s_hashes():
+    import torch.nn.functional as F
+
+    from tokenbench.train.hashes import adapt_hash, all_token_hash, behaviour_cloning_hash, encoder_hash
+    from tokenbench.train.objective import waypoint_loss
+    from tokenbench.train.trainer import with_reducer
+
+    pred, target = torch.randn(4, 10, 2), torch.randn(4, 10, 2)
+    assert torch.equal(waypoint_loss(pred, target, kind="l2"), F.mse_loss(pred, target))
+    sq = (pred - target).square()
+    assert torch.allclose(waypoint_loss(pred, target, 3.0, "l2"), (sq[..., 0] + 3 * sq[..., 1]).mean() / 2)
+    with pytest.raises(ValueError, match="l1, l2"):
+        waypoint_loss(pred, target, kind="huber")
+    recipe = Recipe.for_profile(P)
+    with pytest.raises(ValueError, match="all_token_loss"):
+        dataclasses.replace(recipe, all_token_loss="L2")
+    squared = dataclasses.replace(recipe, all_token_loss="l2")
+    model = build_mllm(P, "all", seed=0)
+    assert encoder_hash(P, squared) == encoder_hash(P, recipe)  # stage 1 has its own loss
+    assert behaviour_cloning_hash(model, squared) != behaviour_cloning_hash(model, recipe)
+    assert all_token_hash(model, squared) != all_token_hash(model, recipe)
+    red = with_reducer(model, "random", P.budget, 0)
+    assert adapt_hash(red, squared) != adapt_hash(red, recipe)  # through the all-token model it adapts to
+
+
+def test_stage_2_fits_the_recipes_waypoint_loss_and_stage_3_fits_l1(trained, tmp_path, monkeypatch):
+    """`all_token_loss = "l2"` reaches every stage-2 fit (behaviour cloning, the DAgger round) and no
+    stage-3 fit (the paper's l1 L_wp, the same for every reducer)."""
+    import shutil
+
+    import tokenbench.train.objective as objective
+    from tokenbench.train.trainer import Trainer
+
+    data, w = trained
+    root = tmp_path / "w"
+    shutil.copytree(w, root, ignore=shutil.ignore_patterns("proxy", "adapt"))  # the encoder is kept
+    seen: list[str] = []
+    real = objective.waypoint_loss
+
+    def spy(pred, target, lateral_weight=1.0, kind="l1"):
+        seen.append(kind)
+        return real(pred, target, lateral_weight, kind)
+
+    monkeypatch.setattr(objective, "waypoint_loss", spy)
+    squared = dataclasses.replace(P, train={**P.train, "all_token_loss": "l2"})
+    trainer = Trainer(squared, root, data, None, "base", progress=False)
+    assert trainer.recipe.all_token_loss == "l2"
+    trainer.encoder(), trainer.all_token()
+    stage2 = len(seen)
+    assert stage2 > 0 and set(seen) == {"l2"}
+    trainer.adapt("random", P.budget)
+    assert len(seen) > stage2 and set(seen[stage2:]) == {"l1"}
 
 
 def test_training_replicate_refits_what_the_seed_refit_pilot_refits(trained, load_script, tmp_path):

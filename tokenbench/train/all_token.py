@@ -51,7 +51,8 @@ def train_all_token(
         return fit(
             params,
             lambda idx, step: driving_loss(
-                model, bank, samples, idx, step, recipe.seed, lateral_weight=recipe.lateral_weight
+                model, bank, samples, idx, step, recipe.seed, lateral_weight=recipe.lateral_weight,
+                loss=recipe.all_token_loss,
             ),
             len(samples),
             optim or recipe.all_token,

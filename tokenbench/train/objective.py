@@ -3,7 +3,10 @@
 L_wp is the l1 distance between predicted and expert waypoints [B, 10, 2] (metres; x forward, y left).
 `lateral_weight` w weights the lateral component, L_wp = mean(|dx| + w |dy|) / 2 (w = 1: the plain l1
 mean, the recipe's default); a pilot's lever (docs/model.md "Recipe history"), since the closed loop
-loses more to the model's path than to its speed (reports/split-control). Reducers that
+loses more to the model's path than to its speed (reports/split-control). `kind` = "l2" squares the
+errors instead, L_wp = mean(dx^2 + w dy^2) / 2 (m^2): a pilot's lever for stage 2 only
+(`Recipe.all_token_loss`), since an l1 fit follows the median of its targets and the rarer slow-downs
+behind traffic lose to the common free-road plan (reports/probe-vehicle-tokens). Reducers that
 train an auxiliary objective put it, already weighted, into `ctx.aux_losses` (SToRM: lambda * L_score
 with lambda = 50, l1 against the pseudo-labels); the harness only adds their sum, so no method is
 special-cased here. Stochastic reducers get a torch.Generator seeded by (seed, step).
@@ -24,13 +27,19 @@ def step_generator(seed: int, step: int) -> torch.Generator:
     return torch.Generator().manual_seed((seed * 1_000_003 + step) % (2**63 - 1))
 
 
-def waypoint_l1(pred: Tensor, target: Tensor, lateral_weight: float = 1.0) -> Tensor:
-    """mean(|dx| + w |dy|) / 2 over [..., 2] waypoints; w = 1 is F.l1_loss exactly."""
-    if lateral_weight == 1.0:
-        return F.l1_loss(pred, target)
+WAYPOINT_LOSSES = ("l1", "l2")
+
+
+def waypoint_loss(pred: Tensor, target: Tensor, lateral_weight: float = 1.0, kind: str = "l1") -> Tensor:
+    """mean(e(dx) + w e(dy)) / 2 over [..., 2] waypoints, e = |.| ("l1") or (.)^2 ("l2"); w = 1 is
+    F.l1_loss / F.mse_loss exactly."""
+    if kind not in WAYPOINT_LOSSES:
+        raise ValueError(f"waypoint loss must be one of {', '.join(WAYPOINT_LOSSES)}, got {kind!r}")
     if lateral_weight < 0:
         raise ValueError(f"lateral_weight must be >= 0, got {lateral_weight}")
-    err = (pred - target).abs()
+    if lateral_weight == 1.0:
+        return F.l1_loss(pred, target) if kind == "l1" else F.mse_loss(pred, target)
+    err = (pred - target).abs() if kind == "l1" else (pred - target).square()
     return (err[..., 0] + lateral_weight * err[..., 1]).mean() / 2
 
 
@@ -43,6 +52,7 @@ def driving_loss(
     seed: int,
     labels: Tensor | None = None,
     lateral_weight: float = 1.0,
+    loss: str = "l1",
 ) -> Tensor:
     frames = bank.window(samples.frame_index[idx])
     pseudo = labels[idx].float() if labels is not None else None
@@ -54,7 +64,7 @@ def driving_loss(
         pseudo_labels=pseudo,
         return_inputs=True,
     )
-    loss = waypoint_l1(wp, samples.target[idx], lateral_weight)
+    total = waypoint_loss(wp, samples.target[idx], lateral_weight, loss)
     for aux in inputs.ctx.aux_losses.values():
-        loss = loss + aux
-    return loss
+        total = total + aux
+    return total

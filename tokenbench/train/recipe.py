@@ -112,6 +112,11 @@ class Recipe:
     # Weight of the lateral (y) component in the waypoint l1 of stages 2 and 3 (objective.waypoint_l1);
     # 1 = the plain l1 (hashed only when it is not 1, so earlier checkpoints keep their hashes).
     lateral_weight: float = 1.0
+    # The waypoint loss of stage 2 (behaviour cloning and the DAgger rounds: the all-token model),
+    # "l1" (the recipe's, as SToRM §III-E) or "l2" (squared errors; a pilot's lever, docs/model.md
+    # "Recipe history"). Stage 3 always fits l1: the paper fixes L_wp for the SToRM family, and every
+    # reducer gets the same stage-3 recipe. Hashed only when it is not "l1".
+    all_token_loss: str = "l1"
     eval_samples: int = 400  # held-out samples for the open-loop errors
     pseudo: PseudoLabelRecipe = field(default_factory=PseudoLabelRecipe)
     # torch threads of the single-process stages (1, 2, pseudo-labels); 0 = every core. Stage-3 worker
@@ -125,6 +130,8 @@ class Recipe:
     def __post_init__(self) -> None:
         if self.replicate < 0:
             raise ValueError(f"replicate must be >= 0 (0 = the recipe's own training), got {self.replicate}")
+        if self.all_token_loss not in ("l1", "l2"):
+            raise ValueError(f"all_token_loss must be 'l1' or 'l2', got {self.all_token_loss!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
