@@ -4,14 +4,17 @@ Every recipe pilot so far (docs/model.md "Recipe history") was judged against on
 shipped recipe, so a difference of a few DS could be the training's own noise. This pilot refits the
 last DAgger round of a trained model, from the same start (round R-1's weights), on the same data, for
 the same 1,200 steps, with recipe fields overridden (`--set seed=1`: only the batch draw differs, a
-replicate that measures that noise; `--set lateral_weight=3` or `--set all_token_loss=l2`: a lever), then adapts the chosen reducers
-(stage 3, the same recipe with the same overrides) and drives them closed loop. The data, the encoder,
+replicate that measures that noise; `--set lateral_weight=3` or `--set all_token_loss=l2`: a lever),
+then adapts the chosen reducers (stage 3, the same recipe with the same overrides) and drives them
+closed loop. The data, the encoder,
 behaviour cloning and rounds 1..R-1 are the source's, untouched.
 
     python scripts/pilot_refit_last_round.py train --weights SRC --data DATA --out OUT --set seed=1 \
         [--set lateral_weight=3] [--reducers random,qformer,storm] [--budget 120]
     python scripts/pilot_refit_last_round.py drive --weights SRC --data DATA --out OUT --set seed=1 \
         --reducer all --track long [--runs 3] --json F
+    python scripts/pilot_refit_last_round.py pairs --weights SRC --data DATA --out OUT --set seed=1 \
+        --twins TWINS [--every 8 --offset 0] --json F
 
 `--stage3-only`: keep SRC's all-token model as it is (copied) and apply the overrides to stage 3 alone
 (`--set seed=1 --stage3-only`: how far a reducer's row moves with its adaptation's seed alone).
@@ -21,6 +24,12 @@ behaviour cloning and rounds 1..R-1 are the source's, untouched.
 instead of its own all-token model's: a transplant that tells whether a SToRM row follows its labels or
 the frozen LLM it is adapted to. FILE's content hash enters stage 3's config hash only; with it, `--set`
 may be left out (`--stage3-only --labels-from FILE`: the source's model, another model's labels).
+
+`pairs`: the refitted all-token model (float16-rounded as `drive` drives it) scored open loop on the
+vehicle twins of a `scripts/pilot_vehicle_twins.py collect` folder TWINS, exactly as that script's
+`pairs` scores its arms and the shipped model (the share of the traffic's slow-down the plan shows, and
+the pair R^2; reports/pilot-vehicle-twins, reports/probe-vehicle-tokens); `--json F` keeps the row
+(never overwritten).
 
 `--set KEY=VALUE`: a Recipe field (dotted for nested ones, e.g. dagger.optim.lr=2e-3), VALUE as JSON;
 the fields that would change the data, the encoder or the rounds before the last (data.*, encoder.*,
@@ -42,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import importlib.util
 import json
 import os
 import shutil
@@ -249,9 +259,40 @@ def load_model(trainer: RefitTrainer, reducer: str, budget: int) -> DrivingMLLM:
     return model
 
 
+def load_twins_pilot():
+    """scripts/pilot_vehicle_twins.py, whose `pairs` measure this script's `pairs` reports (no package)."""
+    spec = importlib.util.spec_from_file_location("pilot_vehicle_twins",
+                                                  Path(__file__).with_name("pilot_vehicle_twins.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def pairs(args: argparse.Namespace, profile: Profile, out: Path, overrides: dict,
+          labels_from: Path | None) -> int:
+    if args.twins is None:
+        raise SystemExit("pairs needs --twins (a scripts/pilot_vehicle_twins.py collect folder)")
+    if args.json is not None and args.json.exists():
+        raise SystemExit(f"{args.json} exists: a finished row is never overwritten")
+    if args.every < 1 or not 0 <= args.offset < args.every:
+        raise SystemExit(f"--every {args.every} / --offset {args.offset}: need every >= 1 and "
+                         "0 <= offset < every")
+    torch.set_num_threads(os.cpu_count() or 1)
+    trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, False, args.stage3_only, labels_from)
+    model = as_shipped(load_model(trainer, "all", profile.budget)).eval()
+    row = {**TAG, **trainer.overrides, "weights": str(out),
+           **load_twins_pilot().pairs_row(model, args.twins.resolve(), profile.name, args.every, args.offset)}
+    text = json.dumps(row)
+    print(text)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(text + "\n")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("command", choices=("train", "drive"))
+    ap.add_argument("command", choices=("train", "drive", "pairs"))
     ap.add_argument("--profile", default="default")
     ap.add_argument("--weights", type=Path, required=True, help="the trained source weights directory")
     ap.add_argument("--data", type=Path, required=True, help="its data directory (with its DAgger rounds)")
@@ -267,7 +308,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", type=int, default=None)
     ap.add_argument("--track", default="long")
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--json", type=Path, default=None, help="drive: resumable results record")
+    ap.add_argument("--json", type=Path, default=None,
+                    help="drive: resumable results record; pairs: the row (never overwritten)")
+    ap.add_argument("--twins", type=Path, default=None, help="pairs: a pilot_vehicle_twins.py collect folder")
+    ap.add_argument("--every", type=int, default=8, help="pairs: every k-th collected episode")
+    ap.add_argument("--offset", type=int, default=0, help="pairs: the first of those episodes")
     args = ap.parse_args(argv)
     profile = get_profile(args.profile)
     source = Recipe.for_profile(profile)
@@ -297,6 +342,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"refit {label(trainer.overrides)} ({args.reducers}): {time.perf_counter() - start:.0f} s; "
               f"timings {trainer.timings}")
         return 0
+    if args.command == "pairs":
+        return pairs(args, profile, out, overrides, labels_from)
     torch.set_num_threads(1)
     trainer = RefitTrainer(profile, out, args.data.resolve(), overrides, False, args.stage3_only, labels_from)
     model = as_shipped(load_model(trainer, args.reducer, budget))

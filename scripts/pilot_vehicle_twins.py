@@ -294,18 +294,26 @@ def pairs(args: argparse.Namespace) -> None:
     where the labels say the traffic slows the expert by >= 2 m/s, how much does the model's plan on the
     real frames lie below its plan on the vehicle-free twin? share = model / label difference; pair_r2:
     the R^2 of the model's difference against the labels' over every pair (added in session 22)."""
-    recipe, profile = recipe_and_profile(args.profile)
     torch.set_num_threads(args.threads)
     if args.arm == "shipped":
+        _, profile = recipe_and_profile(args.profile)
         model = build_mllm(profile, "all", weights=args.weights).eval()
     else:
         model = load_arm(args)
+    row = {"arm": args.arm, **pairs_row(model, args.out, args.profile, args.every, args.offset)}
+    print(json.dumps(row))
+
+
+def pairs_row(model: DrivingMLLM, out: Path, profile_name: str, every: int, offset: int) -> dict:
+    """`pairs`' measures of one all-token model on the twin pairs of every `every`-th episode of the
+    collection in `out` from `offset` (also what scripts/pilot_refit_last_round.py `pairs` reports)."""
+    recipe, profile = recipe_and_profile(profile_name)
     speeds, labels = {}, {}
     for part in PARTS:
-        dirs = data_dirs(args.out, part)
-        episodes = load_all(dirs)[args.offset :: args.every]
+        dirs = data_dirs(out, part)
+        episodes = load_all(dirs)[offset::every]
         if not episodes:
-            raise SystemExit(f"{dirs}: no episode at --offset {args.offset} --every {args.every}")
+            raise SystemExit(f"{dirs}: no episode at --offset {offset} --every {every}")
         store = FrameStore.from_episodes(episodes)
         bank = encode_store(model.encoder, store)
         samples = SampleSet.build(store, profile.frames, profile.frame_stride, recipe.data.sample_stride,
@@ -320,10 +328,9 @@ def pairs(args: argparse.Namespace) -> None:
     pair_r2 = 1.0 - float(((model_resp - label_resp) ** 2).sum()) / sst if sst > 0 else float("nan")
     means = {f"{who}_{part}": round(float(values[part][slows].mean()), 3)
              for who, values in (("label", labels), ("model", speeds)) for part in PARTS}
-    row = {"arm": args.arm, "every": args.every, "offset": args.offset, "pairs": len(label_resp),
-           "slows": int(slows.sum()), **means, "share": round(share, 3),
-           "pair_r2": round(pair_r2, 3)}
-    print(json.dumps({k: (None if isinstance(v, float) and v != v else v) for k, v in row.items()}))
+    row = {"every": every, "offset": offset, "pairs": len(label_resp), "slows": int(slows.sum()), **means,
+           "share": round(share, 3), "pair_r2": round(pair_r2, 3)}
+    return {k: (None if isinstance(v, float) and v != v else v) for k, v in row.items()}
 
 
 def main(argv: list[str] | None = None) -> None:

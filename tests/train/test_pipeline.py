@@ -847,10 +847,48 @@ def test_refit_last_round_pilot_refits_only_the_last_round(trained, load_script,
         module.RefitTrainer(P, only, data, {"dagger": {"optim": {"lr": 0.1}}}, False, stage3_only=True)
 
 
+def test_refit_pilot_fits_the_squared_loss_and_scores_the_twin_pairs(trained, load_script, tmp_path, capsys):
+    """`--set all_token_loss=l2`: the last round refitted under the squared loss (its own hash, its
+    recipe in the report); `pairs` scores that model on a twins collection as pilot_vehicle_twins.py
+    scores its arms, and never overwrites a row."""
+    from tokenbench.train.checkpoints import read_meta
+    from tokenbench.train.trainer import torch_threads
+
+    data, weights = trained
+    module, twins = load_script("pilot_refit_last_round"), load_script("pilot_vehicle_twins")
+    out, collection = tmp_path / "pilot", tmp_path / "twins"
+    argv = ["--profile", "smoke", "--weights", str(weights), "--data", str(data), "--out", str(out),
+            "--set", "all_token_loss=l2"]
+    with torch_threads(torch.get_num_threads()):
+        assert module.main(["train", *argv, "--reducers", ""]) == 0
+    meta = read_meta(all_token_path(out, "proxy"))
+    assert meta["recipe"]["all_token_loss"] == "l2"
+    assert meta["config_hash"] == module.RefitTrainer(P, out, data, {"all_token_loss": "l2"}, False
+                                                      ).all_token_ckpt()[1]
+    twins.main(["collect", "--profile", "smoke", "--weights", str(weights), "--out", str(collection)])
+    record = tmp_path / "pairs.json"
+    with pytest.raises(SystemExit, match="needs --twins"):
+        module.main(["pairs", *argv])
+    pairs = ["pairs", *argv, "--twins", str(collection), "--every", "1", "--json", str(record)]
+    assert module.main(pairs) == 0
+    row = json.loads(record.read_text())
+    assert row["all_token_loss"] == "l2" and row["weights"] == str(out.resolve())
+    trainer = module.RefitTrainer(P, out, data, {"all_token_loss": "l2"}, False)
+    model = module.as_shipped(module.load_model(trainer, "all", P.budget)).eval()
+    expected = twins.pairs_row(model, collection, "smoke", 1, 0)
+    assert {k: row[k] for k in expected} == expected and row["pairs"] > 0
+    with pytest.raises(SystemExit, match="never overwritten"):
+        module.main(pairs)
+    with pytest.raises(SystemExit, match="--offset 2"):
+        module.main(["pairs", *argv, "--twins", str(collection), "--every", "2", "--offset", "2"])
+
+
 def test_refit_overrides_are_parsed_and_limited(load_script):
     module = load_script("pilot_refit_last_round")
-    overrides = module.parse_overrides(["seed=1", "dagger.optim.lr=2e-3", "balance=sqrt", "all_token_loss=l2"])
-    assert overrides == {"seed": 1, "dagger": {"optim": {"lr": 0.002}}, "balance": "sqrt", "all_token_loss": "l2"}
+    overrides = module.parse_overrides(["seed=1", "dagger.optim.lr=2e-3", "balance=sqrt",
+                                        "all_token_loss=l2"])
+    assert overrides == {"seed": 1, "dagger": {"optim": {"lr": 0.002}}, "balance": "sqrt",
+                         "all_token_loss": "l2"}
     assert module.label(overrides) == "seed=1,dagger.optim.lr=0.002,balance=sqrt,all_token_loss=l2"
     for bad in (["data.episodes=3"], ["dagger.episodes=3"], ["seed"]):
         with pytest.raises(SystemExit):
