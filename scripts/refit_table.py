@@ -2,11 +2,12 @@
 
     python scripts/refit_table.py --source reports/default-tracks DIR [DIR ...]
 
---source: a `tokenbench run` output (its cells.jsonl) of the source model. DIR: a folder of
-`scripts/pilot_refit_last_round.py drive --json DIR/<reducer>-<track>.json` records, one refit per
-folder, labelled by its overrides ("seed=1": a replicate, the same recipe with another seed). For every
-(reducer, track) that the source and every refit drove: each model's mean ± std over its runs (the std
-the issue's "<= 3" target is about), then over the models the mean and the std of their means (with
+--source: a `tokenbench run` output (its cells.jsonl) of the source model; where that run has training
+replicates (`--replicates N`), each replicate S > 0 is a model column of its own ("replicate=S"). DIR: a
+folder of `scripts/pilot_refit_last_round.py drive --json DIR/<reducer>-<track>.json` records, one refit
+per folder, labelled by its overrides ("seed=1": a replicate, the same recipe with another seed). For
+every (reducer, track) that the source and every refit drove: each model's mean ± std over its runs (the
+std the issue's "<= 3" target is about), then over the models the mean and the std of their means (with
 seed replicates only: how far a row moves with the training seed); and the same for the gap DS(all) -
 DS(random), paired by run, where both were driven. Only complete records are read.
 """
@@ -84,12 +85,15 @@ def table(runs: pd.DataFrame, tracks: tuple[str, ...] = ("tiny", "short", "long"
 
 
 def combine(source: pd.DataFrame, refits: list[pd.DataFrame]) -> pd.DataFrame:
-    """The source's route table (tokenbench.run.routes) and the refits' rows, one model column."""
+    """The source's route table (tokenbench.run.routes) and the refits' rows, one model column; the
+    source run's training replicates S > 0 are models "replicate=S"."""
     labels = [r["model"].iloc[0] for r in refits]
-    if len(set(labels)) != len(labels) or "source" in labels:
-        raise ValueError(f"two folders hold the same refit: {labels}")
+    replicates = source["replicate"] if "replicate" in source else pd.Series(0, index=source.index)
+    names = ["source" if s == 0 else f"replicate={s}" for s in replicates]
+    if len(set(labels)) != len(labels) or set(labels) & {"source", *names}:
+        raise ValueError(f"two folders (or a folder and the source run) hold the same model: {labels}")
     columns = ["model", "reducer", "track", "run", "route", "ds"]
-    source = source.assign(model="source")[columns]
+    source = source.assign(model=names)[columns]
     return pd.concat([source, *(r[columns] for r in refits)], ignore_index=True)
 
 

@@ -22,9 +22,11 @@ from tokenbench.run.routes import route_table
 
 
 def spread(routes: pd.DataFrame, target: float = 3.0) -> pd.DataFrame:
-    """Per (reducer, budget, track): measured std of the run means and the per-route decomposition."""
+    """Per (reducer, budget, track, training replicate): measured std of the run means and the
+    per-route decomposition (a replicate is another model: its runs are never pooled with another's)."""
     out = []
-    for (reducer, budget, track), g in routes.groupby(["reducer", "budget", "track"], sort=True):
+    keys = ["reducer", "budget", "track", "replicate"]
+    for (reducer, budget, track, replicate), g in routes.groupby(keys, sort=True):
         runs = g["run"].nunique()
         if runs < 2:
             continue
@@ -40,6 +42,7 @@ def spread(routes: pd.DataFrame, target: float = 3.0) -> pd.DataFrame:
                 "reducer": reducer,
                 "budget": budget,
                 "track": track,
+                "replicate": replicate,
                 "runs": runs,
                 "routes": n_routes,
                 "std_measured": float(run_means.std(ddof=1)),

@@ -75,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     cells = args.model / "cells.jsonl" if args.model.is_dir() else args.model
     model = route_table(cells)
-    model = model[model["reducer"] == args.reducer]
+    # the split-control records drove the recipe's own model: a run's training replicates are others
+    model = model[(model["reducer"] == args.reducer) & (model["replicate"] == 0)]
     if model.empty:
         raise SystemExit(f"{cells}: no finished cells of reducer {args.reducer!r}")
     print(table(split_rows(args.split_dir), model).to_string(index=False))

@@ -64,5 +64,23 @@ def test_incomplete_or_foreign_records_are_refused(module, tmp_path):
     with pytest.raises(ValueError, match="not a scripts/pilot_refit_last_round.py record"):
         module.refit_rows(rep)
     record(rep / "all-tiny.json", 1, [[90, 90]])
-    with pytest.raises(ValueError, match="same refit"):
+    with pytest.raises(ValueError, match="same model"):
         module.combine(module.refit_rows(rep), [module.refit_rows(rep), module.refit_rows(rep)])
+
+
+def test_a_source_runs_training_replicates_are_models_of_their_own(module, tmp_path):
+    """A `tokenbench run --replicates N` source: replicate S > 0 is the column "replicate=S", never
+    pooled into the source's runs."""
+    source = tmp_path / "source"
+    source.mkdir()
+    lines = [cell("all", 0, [60, 80]), cell("all", 1, [50, 70])]
+    lines += [cell("all", r, ds) | {"cell_id": f"all@600/tiny/run{r}/replicate1", "replicate": 1}
+              for r, ds in ((0, [90, 90]), (1, [80, 80]))]
+    (source / "cells.jsonl").write_text("".join(json.dumps(c) + "\n" for c in lines))
+    rep = tmp_path / "l2"
+    rep.mkdir()
+    record(rep / "all-tiny.json", 0, [[40, 40], [30, 30]])
+    routes = module.combine(module.route_table(source / "cells.jsonl"), [module.refit_rows(rep)])
+    row = module.table(module.run_means(routes)).to_dict("records")[0]
+    assert (row["source"], row["replicate=1"], row["seed=0"]) == ("65.0 ± 7.1", "85.0 ± 7.1", "35.0 ± 7.1")
+    assert row["mean over models"] == 61.7

@@ -67,3 +67,19 @@ def test_failed_cells_are_left_out_and_an_empty_log_is_an_error(run_spread, tmp_
     (tmp_path / "empty.jsonl").write_text("")
     with pytest.raises(ValueError, match="no finished cell"):
         run_spread.route_table(tmp_path / "empty.jsonl")
+
+
+def test_training_replicates_are_never_pooled(run_spread, tmp_path):
+    write_cells(tmp_path / "cells.jsonl", {"t01": [10.0, 20.0, 30.0]})
+    lines = (tmp_path / "cells.jsonl").read_text().splitlines()
+    with (tmp_path / "cells.jsonl").open("a") as fh:
+        for line in lines:  # replicate 1: the same cells, 50 DS higher
+            c = json.loads(line)
+            c["cell_id"] += "/replicate1"
+            c["replicate"] = 1
+            for r in c["route_results"]:
+                r["ds"] += 50.0
+            fh.write(json.dumps(c) + "\n")
+    table = run_spread.spread(run_spread.route_table(tmp_path / "cells.jsonl"))
+    assert list(table["replicate"]) == [0, 1] and list(table["runs"]) == [3, 3]
+    assert table["std_measured"].tolist() == pytest.approx([10.0, 10.0])

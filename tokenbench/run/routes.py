@@ -17,7 +17,8 @@ from tokenbench.run.results import JsonlLog, latest_by_key
 
 
 def route_table(cells_jsonl: Path) -> pd.DataFrame:
-    """One row per (reducer, budget, track, run, route) of the cells whose latest record is ok."""
+    """One row per (reducer, budget, track, run, replicate, route) of the cells whose latest record is
+    ok (replicate: the training replicate, 0 where a run has none)."""
     rows = []
     for cell in latest_by_key(JsonlLog(cells_jsonl).read(), "cell_id").values():
         if cell.get("status") != "ok":
@@ -29,6 +30,7 @@ def route_table(cells_jsonl: Path) -> pd.DataFrame:
                     "budget": int(cell["budget"]),
                     "track": r["track"],
                     "run": int(cell["run"]),
+                    "replicate": int(cell.get("replicate", 0)),
                     "route": r["route_id"],
                     "ds": float(r["ds"]),
                     "termination": r["termination"],
