@@ -6,8 +6,7 @@ last DAgger round of a trained model, from the same start (round R-1's weights),
 the same 1,200 steps, with recipe fields overridden (`--set seed=1`: only the batch draw differs, a
 replicate that measures that noise; `--set lateral_weight=3` or `--set all_token_loss=l2`: a lever),
 then adapts the chosen reducers (stage 3, the same recipe with the same overrides) and drives them
-closed loop. The data, the encoder,
-behaviour cloning and rounds 1..R-1 are the source's, untouched.
+closed loop. The data, the encoder, behaviour cloning and rounds 1..R-1 are the source's, untouched.
 
     python scripts/pilot_refit_last_round.py train --weights SRC --data DATA --out OUT --set seed=1 \
         [--set lateral_weight=3] [--reducers random,qformer,storm] [--budget 120]

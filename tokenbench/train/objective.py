@@ -21,13 +21,11 @@ from torch import Tensor
 from tokenbench.model.mllm import DrivingMLLM
 
 from .data import FeatureBank, SampleSet
+from .recipe import WAYPOINT_LOSSES
 
 
 def step_generator(seed: int, step: int) -> torch.Generator:
     return torch.Generator().manual_seed((seed * 1_000_003 + step) % (2**63 - 1))
-
-
-WAYPOINT_LOSSES = ("l1", "l2")
 
 
 def waypoint_loss(pred: Tensor, target: Tensor, lateral_weight: float = 1.0, kind: str = "l1") -> Tensor:

@@ -23,6 +23,8 @@ from typing import Any
 
 from tokenbench.profiles import Profile
 
+WAYPOINT_LOSSES = ("l1", "l2")  # objective.waypoint_loss's kinds
+
 
 @dataclass(frozen=True)
 class DataRecipe:
@@ -130,8 +132,8 @@ class Recipe:
     def __post_init__(self) -> None:
         if self.replicate < 0:
             raise ValueError(f"replicate must be >= 0 (0 = the recipe's own training), got {self.replicate}")
-        if self.all_token_loss not in ("l1", "l2"):
-            raise ValueError(f"all_token_loss must be 'l1' or 'l2', got {self.all_token_loss!r}")
+        if self.all_token_loss not in WAYPOINT_LOSSES:
+            raise ValueError(f"all_token_loss must be one of {WAYPOINT_LOSSES}, got {self.all_token_loss!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
