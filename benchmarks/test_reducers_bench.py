@@ -14,7 +14,6 @@ asserted: a loaded machine must not turn a benchmark into a failing test): train
 from __future__ import annotations
 
 import dataclasses
-import inspect
 
 import pytest
 import torch
@@ -57,11 +56,9 @@ def paper_inputs(seed: int = 0) -> tuple[torch.Tensor, Context]:
 @pytest.mark.parametrize("reducer_id", reducers.available())
 def test_reducer_latency(benchmark, reducer_results: list, reducer_id: str) -> None:
     torch.set_num_threads(1)
-    cls = reducers.get_class(reducer_id)
-    # Reducers that take the key width for their MAC count get the one the inputs have.
-    hparams = {"key_dim": KEY_DIM} if "key_dim" in inspect.signature(cls.__init__).parameters else {}
+    # every reducer takes the key width for its MAC count (reducers.api.Reducer): the inputs' one
     reducer = reducers.create(reducer_id, budget=BUDGET, dim=D, frames=T, tokens_per_frame=N,
-                              text_dim=TEXT_DIM, **hparams).eval()
+                              text_dim=TEXT_DIM, key_dim=KEY_DIM).eval()
     tokens, ctx = paper_inputs()
 
     def fresh_inputs():  # untimed: a context with empty output slots and a re-seeded generator
@@ -73,7 +70,7 @@ def test_reducer_latency(benchmark, reducer_results: list, reducer_id: str) -> N
                                  iterations=1)
     assert out.shape == (1, reducer.output_count(T, N), D)
     macs = reducer.macs(T, N, D)
-    benchmark.extra_info.update(macs=macs, target_ms=target_ms(reducer_id), learned=cls.learned,
+    benchmark.extra_info.update(macs=macs, target_ms=target_ms(reducer_id), learned=reducer.learned,
                                 key_dim=KEY_DIM, threads=torch.get_num_threads())
     if benchmark.stats is not None:  # None under --benchmark-disable
         median_ms, min_ms = benchmark.stats.stats.median * 1e3, benchmark.stats.stats.min * 1e3

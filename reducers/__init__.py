@@ -15,9 +15,10 @@ from __future__ import annotations
 import importlib
 
 from .api import SIGNALS, Context, Reducer, frame_budgets
-from .registry import available, create, get_class, register, resolve
+from .registry import available, create, get_class, register, resolve, spec_for
 
-# One module per method; importing registers. Kept as a list so a missing module is a loud error.
+# One module per method; importing registers it. A missing one is an ImportError, never a silently
+# shorter `available()`.
 _BUILTIN_MODULES = (
     "all_tokens",
     "random_select",
@@ -32,11 +33,7 @@ _BUILTIN_MODULES = (
 )
 
 for _name in _BUILTIN_MODULES:
-    try:
-        importlib.import_module(f"{__name__}.{_name}")
-    except ModuleNotFoundError as _err:  # during development a module may not exist yet
-        if _err.name != f"{__name__}.{_name}":
-            raise
+    importlib.import_module(f"{__name__}.{_name}")
 
 __all__ = [
     "SIGNALS",
@@ -48,4 +45,5 @@ __all__ = [
     "get_class",
     "register",
     "resolve",
+    "spec_for",
 ]

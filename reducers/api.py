@@ -206,6 +206,8 @@ class Reducer(nn.Module):
                 raise ValueError(
                     f"ctx.{name} has batch size {value.shape[0]}, tokens have {b}"
                 )
+        if ctx.generator is not None and not isinstance(ctx.generator, torch.Generator):
+            raise ValueError(f"ctx.generator must be a torch.Generator, got {type(ctx.generator).__name__}")
         if ctx.attn_received is not None and "attn_received" in self.signals:
             if tuple(ctx.attn_received.shape) != (b, tn):
                 raise ValueError(

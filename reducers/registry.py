@@ -97,6 +97,17 @@ def resolve(spec: str) -> list[str]:
     return out
 
 
+def spec_for(ids: list[str]) -> str:
+    """The spec that `resolve` turns back into `ids` (as a set, in `resolve`'s order for "all"):
+    "all" for every id, else the comma list, where the identity reducer alone is "all,all" (alone,
+    "all" would mean every reducer)."""
+    if not ids:
+        raise ValueError("no reducer ids to write a spec for")
+    if set(ids) == set(available()):
+        return "all"
+    return "all,all" if list(ids) == ["all"] else ",".join(ids)
+
+
 def _unknown_message(name: str) -> str:
     ids = sorted(_REGISTRY)
     close = difflib.get_close_matches(name, ids, n=3, cutoff=0.5)

@@ -124,6 +124,10 @@ class SToRM(Reducer):
         t, n = ctx.T, ctx.N
         z = self.input_norm(tokens)
         scores = self.predictor(z)
+        # a sort of NaN scores is silently arbitrary (each frame's first tokens): refuse it instead
+        if not torch.isfinite(scores).all():
+            raise ValueError(f"reducer {self.id!r}: the importance predictor's scores contain NaN or inf "
+                             "(its weights or inputs are broken)")
         ctx.scores = scores
         if ctx.training:
             ctx.aux_losses["score"] = score_loss(scores, ctx.pseudo_labels, self.score_weight)

@@ -25,8 +25,13 @@ Three designs share the data and the split; the default, `--design direct`:
                  `pairs` scores a model: reader(twin) - reader(real) against y
     loss         (`--design loss`) the paired design's twins-trained last-frame reader, fitted by Adam
                  in squared and in absolute error: does stage 2's l1 loss hold it back?
+    compact      (`--design compact`) the newest-frame rows only: direct on the real and on the twin's
+                 newest frame, and paired's twins-trained last-frame reader; cheap enough to compare
+                 encoders (`--encoder FILE`, a `scripts/fit_encoder.py` checkpoint, replaces the
+                 weights' encoder; reports/probe-encoder-steps)
 
-    python scripts/probe_vehicle_tokens.py --out PILOT_OUT [--design direct|paired|loss] [--json F]
+    python scripts/probe_vehicle_tokens.py --out PILOT_OUT [--design direct|paired|loss|compact]
+        [--encoder FILE] [--json F]
     python scripts/probe_vehicle_tokens.py --table F            # the markdown table of a record
 
 PILOT_OUT is a `pilot_vehicle_twins.py collect` folder; the default weights are the shipped ones,
@@ -45,6 +50,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import torch
+from safetensors.torch import load_file
 from torch import Tensor
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
@@ -52,6 +58,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 from tokenbench.atomic import atomic_write_bytes  # noqa: E402
 from tokenbench.model.build import build_mllm  # noqa: E402
 from tokenbench.profiles import get_profile  # noqa: E402
+from tokenbench.train.checkpoints import load_prefixed, read_meta  # noqa: E402
 from tokenbench.train.collect import load_all  # noqa: E402
 from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store  # noqa: E402
 from tokenbench.train.recipe import Recipe  # noqa: E402
@@ -188,10 +195,17 @@ def best_penalty(val_r2: list[float]) -> int:
     return max(range(len(val_r2)), key=lambda i: -math.inf if math.isnan(val_r2[i]) else val_r2[i])
 
 
-def direct_rows(splits: dict[str, Split], frames: int) -> list[dict]:
-    """The slow-down y regressed on one part's tokens (the design of question.txt)."""
+# The compact design (reports/probe-encoder-steps/question.txt): the cheap rows of the other two, to
+# compare encoders: the newest frame of each part, and the twins-trained last-frame speed reader.
+COMPACT_FEATURES = {"real, last frame": ("real", 1), "free, last frame": ("free", 1)}
+
+
+def direct_rows(splits: dict[str, Split], frames: int,
+                sets: dict[str, tuple[str, int]] | None = None) -> list[dict]:
+    """The slow-down y regressed on one part's tokens (the design of question.txt); `sets` name ->
+    (part, newest frames read), by default `feature_sets(frames)`."""
     rows = []
-    for name, (part, k) in feature_sets(frames).items():
+    for name, (part, k) in (feature_sets(frames) if sets is None else sets).items():
         start = time.perf_counter()
         x = {s: newest_frames(splits[s].banks[part], splits[s].frame_index[part], k) for s in SPLITS}
         n = x["fit"].shape[0]
@@ -226,12 +240,13 @@ PAIRED_READERS = {  # name -> (parts fitted on, newest frames read)
 }
 
 
-def paired_rows(splits: dict[str, Split]) -> list[dict]:
+def paired_rows(splits: dict[str, Split],
+                readers: dict[str, tuple[tuple[str, ...], int]] = PAIRED_READERS) -> list[dict]:
     """A linear reader of the expert's planned speed, fitted on the real windows and (twins-trained)
     their twins, as the pilot's arms are trained; scored like `pairs` scores a model: its plan on the
     vehicle-free twin less its plan on the real window, against the labels' slow-down y."""
     rows = []
-    for name, (parts, k) in PAIRED_READERS.items():
+    for name, (parts, k) in readers.items():
         start = time.perf_counter()
         x = {(s, part): newest_frames(splits[s].banks[part], splits[s].frame_index[part], k)
              for s in SPLITS for part in PARTS}
@@ -324,17 +339,31 @@ def loss_rows(splits: dict[str, Split]) -> list[dict]:
     return rows
 
 
-DESIGNS = ("direct", "paired", "loss")
+DESIGNS = ("direct", "paired", "loss", "compact")
+
+
+def swap_encoder(model, path: Path, profile_name: str) -> dict:
+    """Load a stage-1 checkpoint (`scripts/fit_encoder.py`) into `model.encoder`; returns what the
+    record says of it. Refuses a checkpoint of another stage or profile, or one that does not fit."""
+    meta = read_meta(path)
+    if meta.get("stage") != "encoder" or meta.get("profile") != profile_name:
+        raise SystemExit(f"{path}: a {meta.get('stage')!r} checkpoint of profile {meta.get('profile')!r}, "
+                         f"not an encoder of profile {profile_name!r}")
+    load_prefixed(model.encoder, load_file(str(path), device="cpu"), "encoder", path)
+    recipe = meta.get("recipe", {})
+    return {"path": str(path), "config_hash": meta["config_hash"],
+            "steps": recipe.get("encoder", {}).get("steps"), "seed": recipe.get("seed")}
 
 
 def probe(out: Path, weights: Path, profile_name: str, every: int, threads: int,
-          design: str = "direct") -> dict:
+          design: str = "direct", encoder: Path | None = None) -> dict:
     if design not in DESIGNS:
         raise ValueError(f"unknown design {design!r} (choose {', '.join(DESIGNS)})")
     torch.set_num_threads(threads)
     profile = get_profile(profile_name)
     recipe = Recipe.for_profile(profile)
     model = build_mllm(profile, "all", weights=weights).eval()
+    encoder_record = None if encoder is None else swap_encoder(model, encoder, profile_name)
     episodes = load_pairs(out)
     index = split_episodes(len(episodes["real"]), every)
     splits = {name: encode_split(model, profile, recipe, episodes, index[name]) for name in SPLITS}
@@ -343,6 +372,10 @@ def probe(out: Path, weights: Path, profile_name: str, every: int, threads: int,
         rows = direct_rows(splits, profile.frames)
     elif design == "paired":
         rows = paired_rows(splits)
+    elif design == "compact":
+        last = "twins-trained, last frame"
+        rows = direct_rows(splits, profile.frames, COMPACT_FEATURES) + paired_rows(
+            splits, {last: PAIRED_READERS[last]})
     else:
         rows = loss_rows(splits)
     counts = {s: {"episodes": len(index[s]), "samples": len(splits[s].y),
@@ -350,9 +383,9 @@ def probe(out: Path, weights: Path, profile_name: str, every: int, threads: int,
     test = splits["test"]
     slows = test.y >= SLOW_M_S
     labels = {f"label_{part}": rounded(float(test.speed[part][slows].mean())) for part in PARTS}
-    return {"out": str(out), "weights": str(weights), "profile": profile_name, "every": every,
-            "design": design, "slow_m_s": SLOW_M_S, "splits": counts, "test_slows_labels": labels,
-            "rows": rows}
+    return {"out": str(out), "weights": str(weights), "encoder": encoder_record, "profile": profile_name,
+            "every": every, "design": design, "slow_m_s": SLOW_M_S, "splits": counts,
+            "test_slows_labels": labels, "rows": rows}
 
 
 def cells(row: dict, keys: tuple[str, ...]) -> str:
@@ -360,7 +393,12 @@ def cells(row: dict, keys: tuple[str, ...]) -> str:
 
 
 def table(record: dict) -> str:
-    """Markdown: one row per feature set (direct) or per reader (paired)."""
+    """Markdown: one row per feature set (direct) or per reader (paired, loss); compact: both tables."""
+    if record.get("design") == "compact":
+        rows = record["rows"]
+        direct = {**record, "design": "direct", "rows": [r for r in rows if "features" in r]}
+        readers = {**record, "design": "paired", "rows": [r for r in rows if "reader" in r]}
+        return table(direct) + "\n" + table(readers).split("\n", 2)[2]  # the test line once
     test = record["splits"]["test"]
     lines = [f"Test: {test['episodes']} episodes, {test['samples']} pairs, {test['slows']} where the traffic "
              f"slows the expert by >= {record['slow_m_s']} m/s.", ""]
@@ -402,7 +440,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--design", choices=DESIGNS, default="direct",
                     help="direct: y from one part's tokens; paired: a speed reader scored on the pairs; "
-                         "loss: one linear reader in l2 and in l1")
+                         "loss: one linear reader in l2 and in l1; compact: the newest-frame rows of "
+                         "direct and paired (to compare encoders)")
+    ap.add_argument("--encoder", type=Path, default=None,
+                    help="a stage-1 checkpoint (scripts/fit_encoder.py) replacing the weights' encoder")
     ap.add_argument("--json", type=Path, default=None, help="write the record here (never overwritten)")
     ap.add_argument("--table", type=Path, default=None, help="print the table of this record and stop")
     args = ap.parse_args(argv)
@@ -413,7 +454,7 @@ def main(argv: list[str] | None = None) -> None:
         ap.error("--out is required unless --table is given")
     if args.json is not None and args.json.exists():
         raise SystemExit(f"{args.json} exists: a finished record is never overwritten")
-    record = probe(args.out, args.weights, args.profile, args.every, args.threads, args.design)
+    record = probe(args.out, args.weights, args.profile, args.every, args.threads, args.design, args.encoder)
     if args.json is not None:
         atomic_write_bytes(args.json, (json.dumps(record, indent=1) + "\n").encode())
     print(table(record), end="")

@@ -130,7 +130,7 @@ def test_the_loss_design_fits_both_losses_on_one_reader(probe):
         assert row["test_pair_r2"] > 0.95 and row["test_share"] == pytest.approx(1.0, abs=0.05)
 
 
-def test_a_smoke_run_writes_a_record_and_refuses_misaligned_twins(probe, tmp_path, capsys):
+def test_a_smoke_run_writes_a_record_and_refuses_misaligned_twins(probe, load_script, tmp_path, capsys):
     data = write_synthetic_episodes(tmp_path / "train", episodes=4, steps=16)
     weights = ensure_trained(get_profile("smoke"), ["all"], "finetune", data_dir=data,
                              weights_dir=tmp_path / "w", progress=False)
@@ -162,6 +162,31 @@ def test_a_smoke_run_writes_a_record_and_refuses_misaligned_twins(probe, tmp_pat
 
     probe.main([*args[:-1], str(tmp_path / "loss.json"), "--design", "loss"])
     assert "| l1, twins-trained, last frame |" in capsys.readouterr().out
+
+    compact = tmp_path / "compact.json"
+    probe.main([*args[:-1], str(compact), "--design", "compact"])
+    result = json.loads(compact.read_text())
+    assert result["encoder"] is None
+    assert [r.get("features", r.get("reader")) for r in result["rows"]] == [
+        "real, last frame", "free, last frame", "twins-trained, last frame"]
+    printed = capsys.readouterr().out
+    assert "| free, last frame |" in printed and "| twins-trained, last frame |" in printed
+    assert printed.count("Test:") == 1
+    # the compact rows are the other designs' rows of the same name, number for number
+    twins_row = json.loads(paired.read_text())["rows"][0]
+    assert {k: v for k, v in result["rows"][2].items() if k != "seconds"} == {
+        k: v for k, v in twins_row.items() if k != "seconds"}
+
+    encoder = tmp_path / "enc.safetensors"
+    load_script("fit_encoder").fit_encoder(data, encoder, "smoke", steps=2, seed=5, progress=False)
+    swapped = tmp_path / "swapped.json"
+    probe.main([*args[:-1], str(swapped), "--design", "compact", "--encoder", str(encoder)])
+    result_swapped = json.loads(swapped.read_text())
+    assert result_swapped["encoder"]["steps"] == 2 and result_swapped["encoder"]["seed"] == 5
+    assert result_swapped["rows"][2]["test_speed_r2_real"] != result["rows"][2]["test_speed_r2_real"]
+    with pytest.raises(SystemExit, match="not an encoder of profile"):
+        all_token = weights / "proxy" / "all-token.safetensors"
+        probe.main([*args[:-2], "--design", "compact", "--encoder", str(all_token)])
 
     shutil.rmtree(out / "data" / "shard0" / "free")
     write_synthetic_episodes(out / "data" / "shard0" / "free" / "tiny", episodes=6, steps=12, seed=4)

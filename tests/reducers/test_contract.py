@@ -68,6 +68,14 @@ def test_bad_tokens_are_rejected(reducer_id: str) -> None:
 
 
 @pytest.mark.parametrize("reducer_id", IDS)
+def test_a_generator_of_another_type_is_rejected(reducer_id: str) -> None:
+    reducer = build(reducer_id, T=T, N=N, D=D, budget=5)
+    tokens, ctx = make_inputs(1, T, N, D, seed=0)
+    with pytest.raises(ValueError, match="ctx.generator must be a torch.Generator, got int"):
+        reducer.reduce(tokens, dataclasses.replace(ctx, generator=0))
+
+
+@pytest.mark.parametrize("reducer_id", IDS)
 def test_bad_budgets_are_rejected(reducer_id: str) -> None:
     with pytest.raises(ValueError, match="budget"):
         build(reducer_id, T=T, N=N, D=D, budget=0)

@@ -13,6 +13,16 @@ def test_available_is_sorted_and_contains_identity():
     assert "all" in ids
 
 
+def test_spec_for_is_the_inverse_of_resolve():
+    for ids in (reducers.available(), ["all"], ["all", "random"], ["storm", "all"], ["tome"]):
+        spec = reducers.spec_for(ids)
+        resolved = reducers.resolve(spec)
+        assert (set(resolved) == set(ids)) if spec == "all" else resolved == ids
+    assert reducers.spec_for(["all"]) == "all,all"  # alone, "all" is every reducer
+    with pytest.raises(ValueError, match="no reducer ids"):
+        reducers.spec_for([])
+
+
 def test_resolve_all_and_lists():
     assert reducers.resolve("all") == reducers.available()
     assert reducers.resolve("*") == reducers.available()

@@ -70,6 +70,18 @@ def test_bad_input_and_geometry_mismatch_raise(rid):
         r.reduce(torch.randn(1, 27, 16), Context(T=3, N=9, training=True, generator=torch.Generator()))
     with pytest.raises(ValueError, match="pseudo_labels must be"):
         r.reduce(torch.randn(1, 27, 16), train_ctx(3, 9, B=1, labels=torch.rand(1, 20)))
+    with pytest.raises(ValueError, match="must be a torch.Generator, got int"):
+        r.reduce(torch.randn(1, 27, 16), Context(T=3, N=9, training=True, generator=3,
+                                                 pseudo_labels=torch.rand(1, 27)))
+
+
+@pytest.mark.parametrize("rid", STORM_IDS)
+def test_non_finite_predicted_scores_raise_instead_of_keeping_each_frames_first_tokens(rid):
+    r = make(rid, T=3, N=9, D=16)
+    with torch.no_grad():
+        next(r.predictor.parameters()).view(-1)[0] = float("nan")
+    with pytest.raises(ValueError, match="scores contain NaN"):
+        r.reduce(torch.randn(1, 27, 16), Context(T=3, N=9))
 
 
 # ------------------------------------------------------------------------------------------ eq. 2

@@ -208,3 +208,13 @@ def test_consistent_pairs_counts_orders_kept_in_every_replicate():
     ds = pd.DataFrame({0: [3.0, 2.0, 1.0], 1: [3.0, 1.0, 2.0], 2: [3.0, 2.0, 2.0]})
     # (0, 1) and (0, 2) keep their order; (1, 2) flips in replicate 1 and ties in replicate 2
     assert consistent_pairs(ds) == (2, 3)
+
+
+def test_reproduce_command_of_an_identity_only_run_names_the_identity_not_every_reducer():
+    """Alone, `--reducers all` means every reducer: a run of the identity reducer alone is `all,all`."""
+    from tokenbench.run.report import reproduce_command
+    from tokenbench.run.report_stats import load_frame
+
+    df = load_frame(FIXTURE)
+    assert reproduce_command(df).startswith("tokenbench run --reducers all,")  # the fixture's several ids
+    assert reproduce_command(df[df["reducer"] == "all"]).startswith("tokenbench run --reducers all,all ")

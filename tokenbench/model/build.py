@@ -12,7 +12,6 @@ geometry: reducers.create(id, budget, dim=D, frames=T, tokens_per_frame=N, text_
 from __future__ import annotations
 
 import hashlib
-import inspect
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,17 +96,11 @@ def llm_tag(llm: nn.Module, choice: LLMChoice) -> str:
 def build_reducer(profile: Profile, reducer: str, budget: int, text_dim: int) -> reducers.Reducer:
     """The reducer at the profile's geometry; key_dim = the encoder's head-mean key width (D / heads)."""
     enc = encoder_config(profile)
-    geometry = dict(
-        dim=profile.dim, frames=profile.frames, tokens_per_frame=profile.tokens_per_frame, text_dim=text_dim
-    )
-    if accepts(reducers.get_class(reducer), "key_dim"):  # key_dim is newer than some reducers' __init__
-        geometry["key_dim"] = enc.dim // enc.heads
-    return reducers.create(reducer, budget, **geometry)
-
-
-def accepts(cls: type, name: str) -> bool:
-    params = inspect.signature(cls.__init__).parameters
-    return name in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    # every reducer takes key_dim (reducers.api.Reducer): one that does not fails here, loudly, rather
+    # than counting its MACs at the wrong key width
+    return reducers.create(reducer, budget, dim=profile.dim, frames=profile.frames,
+                           tokens_per_frame=profile.tokens_per_frame, text_dim=text_dim,
+                           key_dim=enc.dim // enc.heads)
 
 
 def build_mllm(

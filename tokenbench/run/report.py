@@ -225,8 +225,7 @@ def reproduce_command(df: pd.DataFrame, routes_per_track: int | str | None = Non
     `routes_per_track` as recorded in config.json when known, else from the cells' route counts)."""
     import reducers as reducer_lib
 
-    ids = list(dict.fromkeys(df["reducer"]))
-    reducers = "all" if set(ids) == set(reducer_lib.available()) else ",".join(ids)
+    reducers = reducer_lib.spec_for(list(dict.fromkeys(df["reducer"])))
     budgets = sorted(set(int(b) for b in df["budget"]) - {total_tokens(df)}) or [int(df["budget"].iloc[0])]
     tracks = ",".join(t for t in TRACKS if t in set(df["track"]))
     routes = sorted(set(int(r) for r in ok(df)["routes"].dropna())) if len(ok(df)) else []

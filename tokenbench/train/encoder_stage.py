@@ -24,6 +24,8 @@ from .data import FrameStore, bev_targets
 from .loop import FitReport, fit
 from .recipe import Recipe
 
+BEV_CHANNEL_NAMES = ("vehicles", "drivable", "markings")  # SensorSpec's BEV channels, in its order
+
 
 class PretrainHeads(nn.Module):
     def __init__(self, dim: int, grid: tuple[int, int], channels: int = SENSORS.bev_shape[0]) -> None:
@@ -82,10 +84,11 @@ def train_encoder(
 def pretrain_errors(
     encoder: DrivingEncoder, heads: PretrainHeads, store: FrameStore, batch: int = 64, limit: int = 2000
 ) -> dict:
-    """Held-out errors of the pretraining targets: waypoint l1 (m) and BEV occupancy BCE / l1."""
+    """Held-out errors of the pretraining targets: waypoint l1 (m), BEV occupancy BCE / l1, and the BCE of
+    each BEV channel (named as `SensorSpec` orders them)."""
     encoder.eval()
     idx_all = torch.linspace(0, len(store) - 1, min(len(store), limit)).round().long().unique()
-    wp, bce, l1 = [], [], []
+    wp, bce, l1, per_channel = [], [], [], []
     for s in range(0, len(idx_all), batch):
         idx = idx_all[s : s + batch]
         out = encoder(store.rgb[idx], store.bev[idx], store.speed[idx])
@@ -95,7 +98,9 @@ def pretrain_errors(
             F.l1_loss(heads.waypoint_pred(out.tokens), store.waypoints[idx], reduction="sum")
             / (2 * WAYPOINTS)
         )
-        bce.append(F.binary_cross_entropy_with_logits(logits, target, reduction="sum") / target[0].numel())
+        elementwise = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+        bce.append(elementwise.sum() / target[0].numel())
+        per_channel.append(elementwise.sum(dim=(0, 2, 3)) / target[0, 0].numel())
         l1.append(F.l1_loss(torch.sigmoid(logits), target, reduction="sum") / target[0].numel())
     n = len(idx_all)
     return {
@@ -103,4 +108,5 @@ def pretrain_errors(
         "waypoint_l1_m": float(sum(wp) / n),
         "bev_bce": float(sum(bce) / n),
         "bev_l1": float(sum(l1) / n),
+        "bev_bce_per_channel": dict(zip(BEV_CHANNEL_NAMES, (sum(per_channel) / n).tolist(), strict=True)),
     }
