@@ -135,6 +135,11 @@ def test_cli_train_and_bad_input(trained, capsys):
         cli_main(["train", "--profile", "smoke", "--reducers", "nope", "--out", str(w)])
     assert exc.value.code == 2
     assert "unknown reducer" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # the same check as `tokenbench run`'s (run.validate)
+        cli_main(["train", "--profile", "smoke", "--protocol", "plug", "--reducers", "tome,storm",
+                  "--out", str(w)])
+    assert exc.value.code == 2
+    assert "training-free reducers only; storm are learned" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli_main(["train", "--profile", "huge"])
 

@@ -194,15 +194,17 @@ def run_rows(args: argparse.Namespace) -> int:
     for rid, budget in progress:
         row = results.get(reducer=rid, budget=budget)
         if row is None:
+            # the identity (keeps every token) is the paired baseline; every other reducer is timed beside it
+            is_identity = not reducers.get_class(rid).keeps_count
             try:
                 model = build(profile, rid, budget)
-                if args.paired and rid != "all" and baseline is None:
+                if args.paired and not is_identity and baseline is None:
                     baseline = build(profile, "all", None)
                 row = cost_row(model, reducer=rid, budget=budget, pipeline=args.pipeline,
                                measure_fps=measure_fps, warmup=args.warmup, iters=args.iters,
                                paper_text_tokens=text,
-                               baseline=baseline if args.paired and rid != "all" else None,
-                               repeats=args.repeats, is_baseline=args.paired and rid == "all")
+                               baseline=baseline if args.paired and not is_identity else None,
+                               repeats=args.repeats, is_baseline=args.paired and is_identity)
             except (ValueError, TypeError) as err:  # e.g. a reducer needing a signal this pipeline lacks
                 if len(jobs) == 1:
                     raise UsageError(f"reducer {rid!r} (budget {budget}): {err}") from None

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from ..errors import UsageError
 from ..profiles import PROTOCOLS
+
+if TYPE_CHECKING:  # the CLI imports the simulator lazily (fast --help)
+    from ..sim.policy import Policy
 
 BASELINES = ("expert", "straight", "brake", "expert-visible")
 
@@ -42,7 +46,8 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def build_policy(args: argparse.Namespace):
+def build_policy(args: argparse.Namespace) -> tuple[Policy, dict[str, Any]]:
+    """The agent the arguments name, and the config its records carry."""
     agent = args.agent or ("model" if args.reducer else None)
     if agent is None:
         raise UsageError("give --agent (expert, straight, brake, model) or --reducer NAME")

@@ -59,14 +59,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import reducers
     from tokenbench.profiles import get_profile
+    from tokenbench.run.validate import resolve_reducers
     from tokenbench.train import CheckpointError, ensure_trained
     from tokenbench.train.checkpoints import adapt_path, all_token_path, behaviour_cloning_path, report_path
 
     try:
         profile = get_profile(args.profile)
-        ids = reducers.resolve(args.reducers)
     except ValueError as err:
         raise UsageError(str(err)) from None
+    ids = list(resolve_reducers(args.reducers, args.protocol))  # under plug: training-free ones only
     if args.budget is not None and args.budget < 1:
         raise UsageError(f"--budget must be a positive integer, got {args.budget}")
     if args.workers < 1:
@@ -75,14 +76,6 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--replicate must be >= 0 (0 = the recipe's own training), got {args.replicate}")
     if args.llm is not None and not (args.llm / "config.json").is_file():
         raise UsageError(f"--llm {args.llm}: not a Hugging Face checkpoint folder (no config.json)")
-    if args.protocol == "plug":
-        learned = [r for r in ids if reducers.get_class(r).learned]
-        if learned and args.reducers.strip() in ("all", "*"):
-            ids = [r for r in ids if r not in learned]  # "every reducer" under plug = every training-free one
-        elif learned:
-            raise UsageError(
-                f"--protocol plug runs training-free reducers only; {', '.join(learned)} are learned"
-            )
     try:
         root = ensure_trained(
             profile,
@@ -107,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     s = args.replicate
     rows = [("all (before DAgger)", behaviour_cloning_path(root, tag)), ("all", all_token_path(root, tag, s))]
     if args.protocol == "finetune":
-        rows += [(r, adapt_path(root, tag, r, budget, s)) for r in ids if r != "all"]
+        rows += [(r, adapt_path(root, tag, r, budget, s)) for r in ids if reducers.get_class(r).keeps_count]
     if s:
         print(f"training replicate {s}: the last DAgger round and stage 3 refitted with seed + {s}")
     print(f"{'model':<28} {'l1':>7} {'ade':>7} {'fde':>7}   (open loop, held-out episodes, metres)")

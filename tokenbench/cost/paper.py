@@ -40,6 +40,7 @@ class PaperRow:
     fps: float
     stated_extra_tflops: float = 0.0  # non-LLM module cost the paper itself states is in the row
     note: str = ""
+    unstated_module_cost: bool = False  # the row's TFLOPs include a module cost the paper does not state
 
     @property
     def llm_tflops(self) -> float:
@@ -51,10 +52,12 @@ _QFORMER = "incl. an unstated Q-Former cost"
 _PREDICTOR = 2.1e-3  # SToRM's MLP-Mixer predictor with window, 2.1 GFLOPs (paper Table IV)
 TABLE_I: tuple[PaperRow, ...] = (
     PaperRow("llava-1.5-7b", "All-token LMDrive", 3000, 30.80, 16.20, 4),
-    PaperRow("llava-1.5-7b", "LMDrive (Q-Former)", 120, 1.04, 14.10, 24, note=_QFORMER),
+    PaperRow("llava-1.5-7b", "LMDrive (Q-Former)", 120, 1.04, 14.10, 24, note=_QFORMER,
+             unstated_module_cost=True),
     PaperRow("llava-1.5-7b", "SToRM", 120, 1.02, 14.10, 25, _PREDICTOR, note="incl. the 2.1 G predictor"),
     PaperRow("tinyllava-1.5b", "All-token LMDrive", 1800, 2.65, 3.70, 6),
-    PaperRow("tinyllava-1.5b", "LMDrive (Q-Former)", 120, 0.18, 3.30, 34, note=_QFORMER),
+    PaperRow("tinyllava-1.5b", "LMDrive (Q-Former)", 120, 0.18, 3.30, 34, note=_QFORMER,
+             unstated_module_cost=True),
     PaperRow("tinyllava-1.5b", "SToRM", 120, 0.16, 3.30, 36, _PREDICTOR, note="incl. the 2.1 G predictor"),
 )
 
@@ -84,7 +87,7 @@ class ReproducedRow:
     def status(self) -> str:
         if self.row.visual_tokens > 120:
             return "not reachable by one prefill (see ratio check)"
-        if "Q-Former" in self.row.method and abs(self.tflops_error) > TOLERANCE:
+        if self.row.unstated_module_cost and abs(self.tflops_error) > TOLERANCE:
             return "NOT reproduced; row has an unstated Q-Former cost"
         return "reproduced (<=3%)" if abs(self.tflops_error) <= TOLERANCE else "NOT reproduced"
 

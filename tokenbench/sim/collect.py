@@ -24,6 +24,7 @@ from .episode import run_route
 from .expert import ExpertPolicy
 from .instructions import NAVIGATOR_VERSION
 from .noise import NoiseConfig
+from .policy import Policy
 from .spec import POLICY_HZ, SENSORS, SIM_HZ, WAYPOINT_DT, WAYPOINTS
 from .tracks import load_track, track_file
 from .variants import maneuver_variants
@@ -105,7 +106,7 @@ def open_manifest(out: Path, config: CollectConfig) -> dataset.Manifest:
     return manifest
 
 
-def record_episode(out: Path, config: CollectConfig, item: tuple[str, Any, int], policy=None,
+def record_episode(out: Path, config: CollectConfig, item: tuple[str, Any, int], policy: Policy | None = None,
                    collection: str = "") -> dict[str, Any]:
     """Drive one planned episode (`episode_plan` item) and write its file; returns its manifest entry.
 
@@ -134,7 +135,7 @@ def pending_episodes(out: Path, config: CollectConfig, episodes: int) -> tuple[d
 
 
 def collect(out: Path, config: CollectConfig, episodes: int, progress: bool = True,
-            policy=None) -> dataset.Manifest:
+            policy: Policy | None = None) -> dataset.Manifest:
     """Collect until the directory holds `episodes` episodes of this config; returns the manifest.
 
     policy: who drives when `config.agent` is not "expert" (e.g. dagger.ExpertLabelledPolicy); its

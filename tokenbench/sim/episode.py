@@ -27,7 +27,7 @@ from .dataset import Episode
 from .instructions import Navigator
 from .noise import ControlNoise, NoiseConfig
 from .notices import detect_notice
-from .policy import Observation
+from .policy import Observation, Policy
 from .route import Route
 from .spec import POLICY_HZ
 from .tracks import load_track, select_routes
@@ -41,11 +41,11 @@ def _rng(traffic_seed: int, stream: int) -> np.random.Generator:
     return np.random.default_rng([int(traffic_seed), stream])
 
 
-def policy_name(policy) -> str:
+def policy_name(policy: Policy) -> str:
     return str(getattr(policy, "name", type(policy).__name__))
 
 
-def run_route(route: Route, policy, *, seed_offset: int = 0, record: bool = False,
+def run_route(route: Route, policy: Policy, *, seed_offset: int = 0, record: bool = False,
               noise: NoiseConfig | None = None, controller: ControllerConfig | None = None,
               rules: MetricRules | None = None) -> RouteResult | tuple[RouteResult, Episode]:
     rules = rules or MetricRules()
@@ -112,7 +112,7 @@ def run_route(route: Route, policy, *, seed_offset: int = 0, record: bool = Fals
     return result, Episode(arrays=arrays, meta=meta)
 
 
-def run_track(track: str, policy, *, seed: int = 0, route_ids: Iterable[str] | None = None,
+def run_track(track: str, policy: Policy, *, seed: int = 0, route_ids: Iterable[str] | None = None,
               progress: bool = True) -> list[RouteResult]:
     """Run every route of a track (or the given ids, in track order) with one seed offset."""
     routes = select_routes(load_track(track), route_ids, track)

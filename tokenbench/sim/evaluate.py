@@ -19,6 +19,7 @@ from tokenbench.atomic import atomic_write_bytes
 
 from ..metrics import RouteResult, summarize_runs
 from .episode import policy_name, run_route
+from .policy import Policy
 from .tracks import load_track, select_routes
 
 RECORD_FORMAT = "tokenbench-drive"
@@ -46,8 +47,9 @@ def _write(path: Path, record: dict[str, Any]) -> None:
     atomic_write_bytes(path, (json.dumps(record, indent=1) + "\n").encode())
 
 
-def evaluate(track: str, policy, *, seed: int = 0, runs: int = 1, route_ids: Iterable[str] | None = None,
-             results_path: Path | None = None, agent_config: dict[str, Any] | None = None,
+def evaluate(track: str, policy: Policy, *, seed: int = 0, runs: int = 1,
+             route_ids: Iterable[str] | None = None, results_path: Path | None = None,
+             agent_config: dict[str, Any] | None = None,
              progress: bool = True, on_result: Callable[[RouteResult], None] | None = None
              ) -> tuple[list[list[RouteResult]], dict[str, Any]]:
     """Run `runs` runs of the track's (selected) routes; returns per-run results and the summary."""

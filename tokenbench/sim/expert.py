@@ -37,12 +37,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 
 from .predict import predict_positions
 from .spec import SENSORS, WAYPOINT_DT, WAYPOINTS
+
+if TYPE_CHECKING:  # annotations only
+    from .world import World
 
 
 @dataclass(frozen=True)
@@ -125,7 +129,7 @@ class ExpertPolicy:
         self._held = {}
 
     # -- perception over privileged state ---------------------------------------------------------
-    def _nearby(self, world) -> list:
+    def _nearby(self, world: World) -> list:
         ego = world.ego
         out = []
         for o in list(world.env.road.vehicles) + list(world.env.road.objects):
@@ -138,7 +142,7 @@ class ExpertPolicy:
             out.append(o)
         return out
 
-    def _leaders(self, world, others: list) -> tuple[list[tuple[float, float]], set[int]]:
+    def _leaders(self, world: World, others: list) -> tuple[list[tuple[float, float]], set[int]]:
         cfg, path, ego = self.config, world.path, world.ego
         s0, hint = world.probe.s, world.probe.hint
         gaps, ids = [], set()
@@ -160,7 +164,7 @@ class ExpertPolicy:
             ids.add(id(o))
         return gaps, ids
 
-    def _ego_go(self, world) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _ego_go(self, world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Times, arc lengths and positions of the ego if it kept accelerating toward free flow."""
         cfg, path = self.config, world.path
         times = np.arange(cfg.conflict_dt, cfg.conflict_horizon_s + 1e-9, cfg.conflict_dt)
@@ -176,7 +180,7 @@ class ExpertPolicy:
         xy, _ = path.pose_at(s_go)
         return times, s_go, xy
 
-    def _has_right_of_way(self, world, other, t_ego: float, t_other: float) -> bool:
+    def _has_right_of_way(self, world: World, other, t_ego: float, t_other: float) -> bool:
         """Whether `other` must be let through; t_ego / t_other: when each reaches the conflict."""
         ego = world.ego
         rule = world.scenario.yield_rule
@@ -205,7 +209,7 @@ class ExpertPolicy:
         # otherwise first come, first served: yield unless the ego clearly gets there first
         return t_other <= t_ego + self.config.first_margin_s
 
-    def _follows(self, world, other) -> bool:
+    def _follows(self, world: World, other) -> bool:
         """Whether `other` is behind the ego in the ego's lane, moving the same way."""
         s_o, lat_o, k = world.path.project(np.asarray(other.position, float), hint=world.probe.hint,
                                            window=(40, 40))
@@ -217,7 +221,7 @@ class ExpertPolicy:
         cfg = self.config
         return v0 > 2.0 and s_stop - s0 < v0 ** 2 / (2 * cfg.b_max) - 0.5
 
-    def _yield_stops(self, world, others: list, leader_ids: set[int]) -> list[tuple[float, float]]:
+    def _yield_stops(self, world: World, others: list, leader_ids: set[int]) -> list[tuple[float, float]]:
         cfg = self.config
         if not others:
             return []
@@ -262,7 +266,7 @@ class ExpertPolicy:
 
     # -- planning ---------------------------------------------------------------------------------
     # -- lane-change gating (freeway) --------------------------------------------------------------
-    def _target_lane_blocked(self, world, target_index: tuple, others: list) -> bool:
+    def _target_lane_blocked(self, world: World, target_index: tuple, others: list) -> bool:
         """Whether a vehicle in the target lane is beside the ego or would close in on it."""
         cfg, ego = self.config, world.ego
         lane = world.env.road.network.get_lane(target_index)
@@ -284,7 +288,7 @@ class ExpertPolicy:
                 return True
         return False
 
-    def _hold_lane(self, world, others: list):
+    def _hold_lane(self, world: World, others: list):
         """The ego's lane if the route is about to leave it and the target lane is not free, else None."""
         if world.scenario.name != "freeway":
             return None
@@ -299,7 +303,7 @@ class ExpertPolicy:
             return None
         return lane if self._target_lane_blocked(world, target, others) else None
 
-    def _lane_leaders(self, world, lane, others: list) -> list[tuple[float, float]]:
+    def _lane_leaders(self, world: World, lane, others: list) -> list[tuple[float, float]]:
         """IDM constraints along a held lane (same footprint rule as along the path)."""
         ego = world.ego
         s_e, _ = lane.local_coordinates(np.asarray(ego.position, float))
@@ -317,7 +321,7 @@ class ExpertPolicy:
         return gaps
 
     # -- planning ---------------------------------------------------------------------------------
-    def plan(self, world) -> np.ndarray:
+    def plan(self, world: World) -> np.ndarray:
         cfg, path, ego = self.config, world.path, world.ego
         others = self._nearby(world)
         held = self._hold_lane(world, others)

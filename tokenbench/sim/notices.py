@@ -8,7 +8,12 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:  # the world imports nothing from here; annotations only
+    from .world import World
 
 BRAKING_DECEL = -2.5
 BRAKING_RANGE_M = 40.0
@@ -16,7 +21,7 @@ LEADER_LATERAL_M = 2.3
 RAMP_LANE_M = 80.0  # the acceleration lane (freeway.RAMP_PARALLEL_M)
 
 
-def braking_ahead(world) -> bool:
+def braking_ahead(world: World) -> bool:
     ego, path = world.ego, world.path
     s0, hint = world.probe.s, world.probe.hint
     best = None
@@ -34,7 +39,7 @@ def braking_ahead(world) -> bool:
     return float(v.action.get("acceleration", 0.0)) < BRAKING_DECEL and v.speed > 1.0
 
 
-def merging_right(world) -> bool:
+def merging_right(world: World) -> bool:
     params = world.params
     if world.scenario.name != "freeway" or getattr(params, "ramp_x", None) is None:
         return False
@@ -53,7 +58,7 @@ def merging_right(world) -> bool:
     return False
 
 
-def detect_notice(world) -> str | None:
+def detect_notice(world: World) -> str | None:
     if merging_right(world):
         return "notice_merging_right"
     if braking_ahead(world):

@@ -79,7 +79,7 @@ class BrakePolicy:
         return np.zeros((WAYPOINTS, 2), dtype=np.float32)
 
 
-def make_policy(name: str):
+def make_policy(name: str) -> Policy:
     """A baseline or the expert by name ('expert', 'straight', 'brake'; 'expert-visible': the expert
     perceiving only what the model's sensors show, a diagnostic of how much its privileged view adds)."""
     from .expert import ExpertConfig, ExpertPolicy

@@ -158,7 +158,8 @@ def _worker(args: tuple) -> None:
 
 
 def run_workers(
-    prof: Profile, todo: list[str], budget: int, root: Path, data: Path, llm, llm_size: str, workers: int,
+    prof: Profile, todo: list[str], budget: int, root: Path, data: Path, llm: Path | str | None,
+    llm_size: str, workers: int,
     replicate: int = 0,
 ) -> None:
     """Stage 3 in `workers` processes, one reducer per task (a free worker takes the next one, so the

@@ -18,6 +18,7 @@ import gc
 import json
 import sys
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -71,7 +72,8 @@ def log(msg: str) -> None:
 
 
 @contextmanager
-def torch_threads(n: int):
+def torch_threads(n: int) -> Iterator[None]:
+    """torch's intra-op threads set to n (at least 1) inside the block, restored after it."""
     old = torch.get_num_threads()
     torch.set_num_threads(max(1, int(n)))
     try:
@@ -111,7 +113,7 @@ class Trainer:
         profile: Profile,
         root: Path,
         data: Path,
-        llm,
+        llm: Path | str | None,
         llm_size: str,
         progress: bool,
         workers: int = 1,
