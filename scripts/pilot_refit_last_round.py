@@ -79,7 +79,8 @@ from tokenbench.train.checkpoints import (  # noqa: E402
     load_prefixed,
 )
 from tokenbench.train.hashes import needs_pseudo_labels  # noqa: E402
-from tokenbench.train.recipe import Recipe, apply_overrides  # noqa: E402
+from tokenbench.train.recipe import Recipe, apply_overrides, parse_overrides  # noqa: E402
+from tokenbench.train.ship import as_shipped  # noqa: E402
 from tokenbench.train.trainer import Trainer, torch_threads, with_reducer  # noqa: E402
 
 # Recipe fields a refit of the last round may override: how the last round and stage 3 are fitted.
@@ -93,25 +94,17 @@ STAGE3 = ("seed", "lateral_weight", "balance", "adapt")
 TAG = {"pilot": "last_round_seed"}
 
 
-def parse_overrides(items: list[str]) -> dict:
-    """["seed=1", "dagger.optim.lr=2e-3"] -> {"seed": 1, "dagger": {"optim": {"lr": 0.002}}}."""
-    out: dict = {}
+def refit_overrides(items: list[str]) -> dict:
+    """`--set` items as nested overrides (recipe.parse_overrides), refusing fields a refit of the last
+    round cannot change."""
     for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"--set {item!r}: expected KEY=VALUE")
+        key = item.partition("=")[0]
         if not any(key == k or key.startswith(k + ".") for k in REFITTABLE):
             raise SystemExit(f"--set {key}: a refit of the last round changes only {', '.join(REFITTABLE)}")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw  # a bare string, e.g. balance=sqrt
-        node = out
-        *parents, leaf = key.split(".")
-        for part in parents:
-            node = node.setdefault(part, {})
-        node[leaf] = value
-    return out
+    try:
+        return parse_overrides(items)
+    except ValueError as err:
+        raise SystemExit(f"--set: {err}") from None
 
 
 def label(overrides: dict, prefix: str = "") -> str:
@@ -228,17 +221,6 @@ def prepare(src: Path, out: Path, rounds: int, llm_tag: str = "proxy", stage3_on
         shutil.copy2(path, dest)
 
 
-def as_shipped(model: DrivingMLLM) -> DrivingMLLM:
-    """Every floating-point tensor a checkpoint stores (the state dict: parameters and persistent
-    buffers, not e.g. RoPE's recomputed frequencies) rounded through float16, as the shipped weights
-    are."""
-    with torch.no_grad():
-        for tensor in model.state_dict().values():
-            if tensor.is_floating_point():
-                tensor.copy_(tensor.half().float())
-    return model
-
-
 def load_model(trainer: RefitTrainer, reducer: str, budget: int) -> DrivingMLLM:
     trainer.encoder()
     path, chash = trainer.all_token_ckpt()
@@ -315,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     profile = get_profile(args.profile)
     source = Recipe.for_profile(profile)
-    overrides = parse_overrides(args.overrides)
+    overrides = refit_overrides(args.overrides)
     labels_from = args.labels_from.resolve() if args.labels_from else None
     if not overrides and labels_from is None:
         raise SystemExit("give at least one --set KEY=VALUE or --labels-from FILE (an empty refit is the "

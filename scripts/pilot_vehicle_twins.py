@@ -72,6 +72,7 @@ from tokenbench.train.checkpoints import load_prefixed, prefixed  # noqa: E402
 from tokenbench.train.collect import load_all  # noqa: E402
 from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store  # noqa: E402
 from tokenbench.train.recipe import Recipe  # noqa: E402
+from tokenbench.train.ship import as_shipped  # noqa: E402
 from tokenbench.train.weights_dirs import PACKAGED_WEIGHTS  # noqa: E402
 
 ARMS = ("control", "twins", "fit")
@@ -235,11 +236,7 @@ def load_arm(args: argparse.Namespace) -> DrivingMLLM:
     tensors = load_file(str(path))
     for name in ("projector", "head", "llm"):
         load_prefixed(getattr(model, name), tensors, name, path)
-    with torch.no_grad():  # as the shipped weights are stored (pilot_refit_last_round.as_shipped)
-        for tensor in model.state_dict().values():
-            if tensor.is_floating_point():
-                tensor.copy_(tensor.half().float())
-    return model.eval()
+    return as_shipped(model).eval()  # as the shipped weights are stored
 
 
 def routes(args: argparse.Namespace) -> list[str] | None:

@@ -890,14 +890,14 @@ def test_refit_pilot_fits_the_squared_loss_and_scores_the_twin_pairs(trained, lo
 
 def test_refit_overrides_are_parsed_and_limited(load_script):
     module = load_script("pilot_refit_last_round")
-    overrides = module.parse_overrides(["seed=1", "dagger.optim.lr=2e-3", "balance=sqrt",
+    overrides = module.refit_overrides(["seed=1", "dagger.optim.lr=2e-3", "balance=sqrt",
                                         "all_token_loss=l2"])
     assert overrides == {"seed": 1, "dagger": {"optim": {"lr": 0.002}}, "balance": "sqrt",
                          "all_token_loss": "l2"}
     assert module.label(overrides) == "seed=1,dagger.optim.lr=0.002,balance=sqrt,all_token_loss=l2"
     for bad in (["data.episodes=3"], ["dagger.episodes=3"], ["seed"]):
         with pytest.raises(SystemExit):
-            module.parse_overrides(bad)
+            module.refit_overrides(bad)
     with pytest.raises(SystemExit, match="an empty refit is the source model"):
         module.main(["train", "--weights", "w", "--data", "d", "--out", "o"])
 

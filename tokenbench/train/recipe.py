@@ -152,6 +152,29 @@ class Recipe:
         return apply_overrides(Recipe(), profile.train, "profile.train")
 
 
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """Command-line overrides as `apply_overrides` takes them, values read as JSON (a bare word stays a
+    string): ["seed=1", "dagger.optim.lr=2e-3"] -> {"seed": 1, "dagger": {"optim": {"lr": 0.002}}}.
+    An item without "=" or with an empty key is a ValueError."""
+    import json
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{item!r}: expected KEY=VALUE")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw  # a bare string, e.g. balance=sqrt
+        node = out
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return out
+
+
 def apply_overrides(obj: Any, overrides: dict[str, Any], where: str) -> Any:
     """A copy of dataclass `obj` with nested `overrides`; unknown names are a ValueError naming them."""
     fields = {f.name: f for f in dataclasses.fields(obj)}

@@ -24,6 +24,17 @@ from .checkpoints import read_meta
 from .weights_dirs import PACKAGED_WEIGHTS
 
 
+def as_shipped(model: torch.nn.Module) -> torch.nn.Module:
+    """`model` with every floating-point tensor a checkpoint stores (the state dict: parameters and
+    persistent buffers, not e.g. RoPE's recomputed frequencies) rounded through float16, in place, as
+    `ship` stores them: a pilot's float32 weights then drive as the shipped weights would."""
+    with torch.no_grad():
+        for tensor in model.state_dict().values():
+            if tensor.is_floating_point():
+                tensor.copy_(tensor.half().float())
+    return model
+
+
 def ship(src: Path, profile: str = "default", dest: Path | None = None) -> Path:
     prof = get_profile(profile)
     src = Path(src)
