@@ -25,20 +25,15 @@ import torch
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
-from tokenbench.model.build import build_mllm  # noqa: E402
-from tokenbench.profiles import get_profile  # noqa: E402
+from tokenbench.profiles import Profile, get_profile  # noqa: E402
 from tokenbench.train.checkpoints import prefixed, save_checkpoint  # noqa: E402
-from tokenbench.train.collect import ensure_data, load_all  # noqa: E402
-from tokenbench.train.data import FrameStore, split_episodes  # noqa: E402
 from tokenbench.train.encoder_stage import pretrain_errors, train_encoder  # noqa: E402
-from tokenbench.train.hashes import encoder_hash  # noqa: E402
-from tokenbench.train.recipe import Recipe, apply_overrides  # noqa: E402
-from tokenbench.train.trainer import write_report  # noqa: E402
+from tokenbench.train.recipe import Recipe, with_overrides  # noqa: E402
+from tokenbench.train.trainer import Trainer, write_report  # noqa: E402
 
 
-def encoder_recipe(profile_name: str, steps: int | None, seed: int | None) -> Recipe:
-    """The profile's recipe with stage 1's steps and the seed replaced (None keeps the recipe's)."""
-    recipe = Recipe.for_profile(get_profile(profile_name))
+def encoder_profile(profile_name: str, steps: int | None, seed: int | None) -> Profile:
+    """The profile with stage 1's steps and the seed replaced in its recipe (None keeps the recipe's)."""
     overrides: dict = {}
     if steps is not None:
         if steps < 1:
@@ -46,7 +41,12 @@ def encoder_recipe(profile_name: str, steps: int | None, seed: int | None) -> Re
         overrides["encoder"] = {"steps": steps}
     if seed is not None:
         overrides["seed"] = seed
-    return apply_overrides(recipe, overrides, "fit_encoder")
+    return with_overrides(get_profile(profile_name), overrides)
+
+
+def encoder_recipe(profile_name: str, steps: int | None, seed: int | None) -> Recipe:
+    """The recipe `encoder_profile` trains under."""
+    return Recipe.for_profile(encoder_profile(profile_name, steps, seed))
 
 
 def fit_encoder(data: Path, out: Path, profile_name: str = "default", steps: int | None = None,
@@ -59,21 +59,19 @@ def fit_encoder(data: Path, out: Path, profile_name: str = "default", steps: int
         raise SystemExit(f"{out} exists: a finished checkpoint is never overwritten")
     if threads:
         torch.set_num_threads(threads)
-    profile = get_profile(profile_name)
-    recipe = encoder_recipe(profile_name, steps, seed)
-    model = build_mllm(profile, "all", seed=recipe.seed)
-    train, held = split_episodes(load_all(ensure_data(data, recipe, progress)), recipe.data.heldout_every)
-    train_store, held_store = FrameStore.from_episodes(train), FrameStore.from_episodes(held)
+    # the pipeline's own trainer (its data, split and initial weights: build_mllm with the recipe's
+    # seed), whose stage 1 is fitted here with the heads kept for the per-channel errors
+    trainer = Trainer(encoder_profile(profile_name, steps, seed), out.parent, data, None, "base", progress)
+    recipe = trainer.recipe
+    train_store, held_store = trainer.stores()
     print(f"stage 1 ({recipe.encoder.steps} steps, seed {recipe.seed}) on {len(train_store)} frames; "
           f"held out {len(held_store)}", flush=True)
-    fit, heads = train_encoder(model.encoder, train_store, recipe, progress)
-    errors = pretrain_errors(model.encoder, heads, held_store)
-    chash = encoder_hash(profile, recipe)
+    fit, heads = train_encoder(trainer.base.encoder, train_store, recipe, progress)
+    errors = pretrain_errors(trainer.base.encoder, heads, held_store)
+    _, chash = trainer.encoder_ckpt()  # the pipeline's encoder hash of this recipe
     out.parent.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(out, prefixed(model.encoder, "encoder"),
-                    {"config_hash": chash, "stage": "encoder", "profile": profile.name,
-                     "profile_hash": profile.config_hash(), "recipe": recipe.to_dict(),
-                     "script": "scripts/fit_encoder.py"})
+    save_checkpoint(out, prefixed(trainer.base.encoder, "encoder"),
+                    {**trainer.meta("encoder", chash), "script": "scripts/fit_encoder.py"})
     report = {"config_hash": chash, "data": str(data), "steps": recipe.encoder.steps, "seed": recipe.seed,
               "training_frames": len(train_store), "fit": fit.to_dict(), "heldout": errors}
     write_report(out, report)

@@ -25,7 +25,6 @@ overwrites a finished record (tokenbench.sim.evaluate).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import time
 from pathlib import Path
@@ -40,21 +39,10 @@ from tokenbench.model.build import build_mllm  # noqa: E402
 from tokenbench.profiles import Profile, get_profile  # noqa: E402
 from tokenbench.sim.evaluate import evaluate  # noqa: E402
 from tokenbench.train import CheckpointError, ensure_trained  # noqa: E402
-from tokenbench.train.recipe import Recipe, parse_overrides  # noqa: E402
+from tokenbench.train.recipe import Recipe, parse_overrides, with_overrides  # noqa: E402
 from tokenbench.train.ship import as_shipped  # noqa: E402
 
 PILOT_KEY = "pilot_recipe"  # in the drive records' agent config, with the overrides
-
-
-def merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
-    """`base` with `overrides` merged in, nested dicts merged key by key (neither is changed)."""
-    out = dict(base)
-    for key, value in overrides.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = merged(out[key], value)
-        else:
-            out[key] = value
-    return out
 
 
 def pilot_profile(name: str, items: list[str]) -> tuple[Profile, dict[str, Any]]:
@@ -67,12 +55,11 @@ def pilot_profile(name: str, items: list[str]) -> tuple[Profile, dict[str, Any]]
         raise SystemExit(f"--set: {err}") from None
     if not overrides:
         raise SystemExit("give at least one --set KEY=VALUE (without one the pilot is the suite's recipe)")
-    profile = dataclasses.replace(base, train=merged(base.train, overrides))
     try:
-        recipe = Recipe.for_profile(profile)
+        profile = with_overrides(base, overrides)
     except (ValueError, TypeError) as err:
         raise SystemExit(f"--set: {err}") from None
-    if recipe == Recipe.for_profile(base):
+    if Recipe.for_profile(profile) == Recipe.for_profile(base):
         raise SystemExit(f"--set {' '.join(items)} leaves profile {name!r}'s recipe as it is")
     return profile, overrides
 

@@ -18,6 +18,7 @@ Stages (tokenbench/train/pipeline.py):
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -156,8 +157,6 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
     """Command-line overrides as `apply_overrides` takes them, values read as JSON (a bare word stays a
     string): ["seed=1", "dagger.optim.lr=2e-3"] -> {"seed": 1, "dagger": {"optim": {"lr": 0.002}}}.
     An item without "=" or with an empty key is a ValueError."""
-    import json
-
     out: dict[str, Any] = {}
     for item in items:
         key, sep, raw = item.partition("=")
@@ -173,6 +172,26 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
             node = node.setdefault(part, {})
         node[leaf] = value
     return out
+
+
+def merged_knobs(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """`base` with `overrides` merged in, nested dicts key by key (neither is changed)."""
+    out = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merged_knobs(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def with_overrides(profile: Profile, overrides: dict[str, Any]) -> Profile:
+    """`profile` with `overrides` merged into its recipe knobs (`profile.train`), so that the recipe,
+    and with it every checkpoint's config hash, is the changed one wherever the profile goes (stage-3
+    and DAgger worker processes too). An unknown field is a ValueError."""
+    changed = dataclasses.replace(profile, train=merged_knobs(profile.train, overrides))
+    Recipe.for_profile(changed)  # validates the overrides
+    return changed
 
 
 def apply_overrides(obj: Any, overrides: dict[str, Any], where: str) -> Any:
