@@ -14,7 +14,7 @@ the learner drives and the expert labels the way back to the route lane; under n
 collected before NAVIGATOR_VERSION 2) the navigator moved on with route progress, so a lane change the
 learner missed was still to be made under the next instruction ("follow the lane"). Navigator 2 keeps
 the lane change until it is done (tokenbench.sim.instructions), which this script measures too.
-A diagnostic (README, "Why the driving targets are missed"), not part of the pipeline.
+A diagnostic (docs/model.md, "Why the driving targets are missed (details)"), not part of the pipeline.
 """
 
 from __future__ import annotations
