@@ -124,8 +124,9 @@ def report(pilot: Path, reference: Path, shipped: Path) -> str:
             if c is None:
                 continue
             note = "" if c.complete else " (unfinished)"
-            lines.append(f"| {r} | {t} | {fmt(c.ds)}{note} | {fmt(c.rc)} | "
-                         f"{statistics.fmean(c.is_):.2f} | {fmt(ship.get((r, t), []))} |")
+            is_ = f"{statistics.fmean(c.is_):.2f}" if c.is_ else "-"
+            lines.append(f"| {r} | {t} | {fmt(c.ds)}{note} | {fmt(c.rc)} | {is_} | "
+                         f"{fmt(ship.get((r, t), []))} |")
     lines.append("")
     for t in TRACKS:  # reported, not used: the all-token - random gap, pilot beside shipped
         a, b = cells.get(("all", t)), cells.get(("random", t))

@@ -56,3 +56,12 @@ def test_the_reference_recomputed_from_the_replicates_matches_the_rule(pd_script
     assert abs(mean - pd_script.RULE_MEAN) < 0.05 and abs(std - pd_script.RULE_STD) < 0.05
     for track, (ref, ref_std) in pd_script.RULE_TRACKS.items():
         assert abs(per_track[track][0] - ref) < 0.05 and abs(per_track[track][1] - ref_std) < 0.05
+
+
+def test_the_report_shows_an_unfinished_record_and_takes_no_decision(pd_script, tmp_path: Path):
+    root = Path(__file__).resolve().parents[2] / "reports"
+    (tmp_path / "all-tiny.json").write_text(json.dumps({"format": "tokenbench-drive", "complete": False,
+                                                        "results": []}))  # a drive just begun
+    text = pd_script.report(tmp_path, root / "default-replicates", root / "default-tracks")
+    assert "| all | tiny | - (unfinished) | - | - | 67.0 ± 5.2 |" in text
+    assert "decision: no decision" in text
