@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+from collections import Counter
 from pathlib import Path
 from typing import NamedTuple
 
@@ -37,12 +38,14 @@ RULE_TRACKS = {"tiny": (66.6, 3.0), "short": (57.5, 4.7), "long": (51.7, 4.0)}
 
 
 class Cell(NamedTuple):
-    """One reducer on one track: the run means of DS, RC, IS and whether every run is finished."""
+    """One reducer on one track: the run means of DS, RC, IS, how its episodes ended, and whether every
+    run is finished."""
 
     ds: list[float]
     rc: list[float]
     is_: list[float]
     complete: bool
+    ends: dict[str, int] | None = None
 
 
 def read_cell(path: Path) -> Cell:
@@ -51,8 +54,9 @@ def read_cell(path: Path) -> Cell:
     if record.get("format") != "tokenbench-drive":
         raise ValueError(f"{path}: not a tokenbench drive record (format {record.get('format')!r})")
     per_run = record.get("summary", {}).get("per_run", [])
+    ends = Counter(r["termination"] for r in record.get("results", []))
     return Cell([r["ds"] for r in per_run], [r["rc"] for r in per_run], [r["is"] for r in per_run],
-                bool(record.get("complete")))
+                bool(record.get("complete")), dict(ends))
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:
@@ -94,10 +98,24 @@ def decide(all_token: dict[str, Cell]) -> tuple[str, list[str]]:
     return "measured, not adopted", reasons
 
 
-def shipped_cells(results_csv: Path) -> dict[tuple[str, str], list[float]]:
-    """(reducer, track) -> run DS of a `tokenbench run` folder (the shipped recipe's table)."""
+def shipped_cells(results_csv: Path) -> dict[tuple[str, str], Cell]:
+    """(reducer, track) -> the cell of a `tokenbench run` folder (the shipped recipe's table)."""
     table = pd.read_csv(results_csv)
-    return {(r, t): g.sort_values("run").ds.tolist() for (r, t), g in table.groupby(["reducer", "track"])}
+    cells = {}
+    for (r, t), g in table.groupby(["reducer", "track"]):
+        g = g.sort_values("run")
+        ends: Counter[str] = Counter()
+        for counts in g.terminations:
+            ends.update(json.loads(counts))
+        cells[(r, t)] = Cell(g.ds.tolist(), g.rc.tolist(), g["is"].tolist(), True, dict(ends))
+    return cells
+
+
+def fmt_ends(cell: Cell | None) -> str:
+    """Episodes completed / ended in a collision / ended off the route."""
+    if cell is None or not cell.ends:
+        return "-"
+    return " / ".join(str(cell.ends.get(k, 0)) for k in ("route_completed", "collision", "route_deviation"))
 
 
 def fmt(values: list[float]) -> str:
@@ -116,7 +134,8 @@ def report(pilot: Path, reference: Path, shipped: Path) -> str:
     if not cells:
         raise SystemExit(f"{pilot}: no REDUCER-TRACK.json drive records")
     ship = shipped_cells(shipped / "results.csv") if (shipped / "results.csv").exists() else {}
-    lines = ["| reducer | track | pilot DS | RC | IS | shipped recipe DS |", "|---|---|--:|--:|--:|--:|"]
+    lines = ["| reducer | track | pilot DS | RC | IS | shipped recipe DS | episodes completed / collision / "
+             "deviation: pilot, shipped |", "|---|---|--:|--:|--:|--:|--:|"]
     reducers = sorted({r for r, _ in cells}, key=lambda r: (r != "all", r))
     for r in reducers:
         for t in TRACKS:
@@ -125,14 +144,16 @@ def report(pilot: Path, reference: Path, shipped: Path) -> str:
                 continue
             note = "" if c.complete else " (unfinished)"
             is_ = f"{statistics.fmean(c.is_):.2f}" if c.is_ else "-"
+            shipped_cell = ship.get((r, t))
             lines.append(f"| {r} | {t} | {fmt(c.ds)}{note} | {fmt(c.rc)} | {is_} | "
-                         f"{fmt(ship.get((r, t), []))} |")
+                         f"{fmt(shipped_cell.ds if shipped_cell else [])} | "
+                         f"{fmt_ends(c)}, {fmt_ends(shipped_cell)} |")
     lines.append("")
     for t in TRACKS:  # reported, not used: the all-token - random gap, pilot beside shipped
         a, b = cells.get(("all", t)), cells.get(("random", t))
         if a and b and a.ds and b.ds:
             gap = statistics.fmean(a.ds) - statistics.fmean(b.ds)
-            ship_gap = (statistics.fmean(ship[("all", t)]) - statistics.fmean(ship[("random", t)])
+            ship_gap = (statistics.fmean(ship[("all", t)].ds) - statistics.fmean(ship[("random", t)].ds)
                         if ("all", t) in ship and ("random", t) in ship else float("nan"))
             lines.append(f"all - random@120 on {t}: {gap:+.1f} (shipped recipe {ship_gap:+.1f})")
     mean, std, per_track = reference_from_records(reference / "results.csv")

@@ -41,10 +41,12 @@ def test_harmful_below_the_margin_and_no_decision_when_a_cell_is_missing(pd_scri
 def test_read_cell_takes_run_means_and_refuses_another_format(pd_script, tmp_path: Path):
     path = tmp_path / "all-tiny.json"
     runs = [{"ds": 50.0, "rc": 70.0, "is": 0.7}, {"ds": 60.0, "rc": 80.0, "is": 0.8}]
-    path.write_text(json.dumps({"format": "tokenbench-drive", "complete": True,
+    episodes = [{"termination": e} for e in ("collision", "route_completed", "collision")]
+    path.write_text(json.dumps({"format": "tokenbench-drive", "complete": True, "results": episodes,
                                 "summary": {"per_run": runs}}))
     c = pd_script.read_cell(path)
     assert c.ds == [50.0, 60.0] and c.rc == [70.0, 80.0] and c.complete
+    assert pd_script.fmt_ends(c) == "1 / 2 / 0"
     path.write_text(json.dumps({"format": "other"}))
     with pytest.raises(ValueError, match="not a tokenbench drive record"):
         pd_script.read_cell(path)
@@ -63,5 +65,5 @@ def test_the_report_shows_an_unfinished_record_and_takes_no_decision(pd_script, 
     (tmp_path / "all-tiny.json").write_text(json.dumps({"format": "tokenbench-drive", "complete": False,
                                                         "results": []}))  # a drive just begun
     text = pd_script.report(tmp_path, root / "default-replicates", root / "default-tracks")
-    assert "| all | tiny | - (unfinished) | - | - | 67.0 ± 5.2 |" in text
+    assert "| all | tiny | - (unfinished) | - | - | 67.0 ± 5.2 | -, 23 / 11 / 14 |" in text
     assert "decision: no decision" in text
