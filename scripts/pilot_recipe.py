@@ -83,11 +83,14 @@ def drive(args: argparse.Namespace, profile: Profile, overrides: dict[str, Any])
         model = build_mllm(profile, args.reducer, args.budget, weights=args.out)
     except (CheckpointError, ValueError, FileNotFoundError) as err:  # a missing or foreign checkpoint
         raise SystemExit(f"cannot load the pilot's {args.reducer} model from {args.out}: {err}") from None
-    policy = ModelPolicy(as_shipped(model).eval(), seed=0)
+    # as shipped (float16-rounded) unless --float32 asks for the weights as trained (a diagnostic)
+    policy = ModelPolicy((model if args.float32 else as_shipped(model)).eval(), seed=0)
     routes = [r for r in args.routes.split(",") if r] if args.routes else None
+    agent_config = {PILOT_KEY: overrides, "weights": str(args.out)}
+    if args.float32:  # only then: the float16 records keep the config they were begun with
+        agent_config["float16_rounded"] = False
     _, summary = evaluate(args.track, policy, runs=args.runs, route_ids=routes, results_path=args.json,
-                          progress=not args.no_progress,
-                          agent_config={PILOT_KEY: overrides, "weights": str(args.out)})
+                          progress=not args.no_progress, agent_config=agent_config)
     ds = summary["ds"]
     print(f"{policy.name} (pilot recipe {overrides}) {args.track}: DS {ds['mean']:.1f} ± {ds['std']:.1f}  "
           f"RC {summary['rc']['mean']:.1f}  IS {summary['is']['mean']:.2f}")
@@ -110,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--routes", default=None, help="drive: comma-separated route ids (default: all)")
     ap.add_argument("--json", type=Path, default=None, help="drive: the record (resumes, never overwritten)")
+    ap.add_argument("--float32", action="store_true",
+                    help="drive: the weights as trained, not float16-rounded as shipped (a diagnostic)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     profile, overrides = pilot_profile(args.profile, args.overrides)

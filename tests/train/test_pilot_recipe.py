@@ -59,6 +59,11 @@ def test_a_smoke_pilot_trains_into_its_own_hashes_and_drives(pilot, tmp_path, ca
     saved = json.loads(record.read_text())
     assert saved["config"]["agent_config"]["pilot_recipe"] == {"encoder": {"steps": 6}}
     assert [r["route_id"] for r in saved["results"]] == ["t01"]
+    assert "float16_rounded" not in saved["config"]["agent_config"]  # as shipped: the default
+    record32 = tmp_path / "drive32.json"
+    assert pilot.main(["drive", *argv, "--reducer", "random", "--track", "tiny", "--runs", "1",
+                       "--routes", "t01", "--json", str(record32), "--float32"]) == 0
+    assert json.loads(record32.read_text())["config"]["agent_config"]["float16_rounded"] is False
 
     # weights trained under the suite's recipe do not load as the pilot's, and the other way round
     suite = ensure_trained(get_profile("smoke"), ["all"], "finetune", data_dir=data,
