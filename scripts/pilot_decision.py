@@ -29,6 +29,8 @@ from typing import NamedTuple
 
 import pandas as pd
 
+from tokenbench.sim.evaluate import RECORD_FORMAT
+
 TRACKS = ("tiny", "short", "long")
 # decision-rule-pilot.txt, as committed before the pilot's training (the decision uses these).
 RULE_MEAN = 58.62
@@ -51,7 +53,7 @@ class Cell(NamedTuple):
 def read_cell(path: Path) -> Cell:
     """A `tokenbench drive --json` / `pilot_recipe.py drive --json` record."""
     record = json.loads(path.read_text())
-    if record.get("format") != "tokenbench-drive":
+    if record.get("format") != RECORD_FORMAT:  # the format evaluate() writes
         raise ValueError(f"{path}: not a tokenbench drive record (format {record.get('format')!r})")
     per_run = record.get("summary", {}).get("per_run", [])
     ends = Counter(r["termination"] for r in record.get("results", []))
