@@ -176,16 +176,16 @@ def train(args: argparse.Namespace) -> None:
 
 def drive(args: argparse.Namespace) -> None:
     from tokenbench.agent import ModelPolicy
-    from tokenbench.model.build import build_mllm
     from tokenbench.sim.evaluate import evaluate
     from tokenbench.train import weights_dir
+    from tokenbench.train.loading import load_mllm
 
     torch.set_num_threads(1)
     path = args.out / f"{args.variant}.safetensors"
     if args.protocol == "finetune" and not path.exists():
         raise SystemExit(f"{path} is missing: run `train --out {args.out}` first")
     root = args.weights or weights_dir(args.profile)
-    base = build_mllm(args.profile, BASE, weights=root, protocol="plug")  # the variants have no parameters
+    base = load_mllm(args.profile, BASE, weights=root, protocol="plug")  # the variants have no parameters
     model = with_variant(base, args.variant, 0)  # plug: the all-token model's projector and head
     if args.protocol == "finetune":
         tensors = load_file(str(path))

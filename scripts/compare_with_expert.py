@@ -57,8 +57,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     route = select_routes(load_track(args.track), [args.route], args.track)[0]
-    model = build_model_policy(args.reducer, args.budget, profile=args.profile, weights=args.weights,
-                               train_missing=False)
+    model = build_model_policy(args.reducer, args.budget, profile=args.profile, weights=args.weights)
     policy = ModelWithExpertLog(model)
     result = run_route(route, policy, seed_offset=args.seed)
     print(f"{'step':>4} {'speed':>5}  model wp1/5/10 | expert wp1/5/10  instruction")

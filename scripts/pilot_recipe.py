@@ -35,10 +35,10 @@ import torch
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 from tokenbench.agent import ModelPolicy  # noqa: E402
-from tokenbench.model.build import build_mllm  # noqa: E402
 from tokenbench.profiles import Profile, get_profile  # noqa: E402
 from tokenbench.sim.evaluate import evaluate  # noqa: E402
 from tokenbench.train import CheckpointError, ensure_trained  # noqa: E402
+from tokenbench.train.loading import load_mllm  # noqa: E402
 from tokenbench.train.recipe import Recipe, parse_overrides, with_overrides  # noqa: E402
 from tokenbench.train.ship import as_shipped  # noqa: E402
 
@@ -80,7 +80,7 @@ def drive(args: argparse.Namespace, profile: Profile, overrides: dict[str, Any])
         raise SystemExit("drive needs --reducer and --track")
     torch.set_num_threads(1)
     try:
-        model = build_mllm(profile, args.reducer, args.budget, weights=args.out)
+        model = load_mllm(profile, args.reducer, args.budget, weights=args.out)
     except (CheckpointError, ValueError, FileNotFoundError) as err:  # a missing or foreign checkpoint
         raise SystemExit(f"cannot load the pilot's {args.reducer} model from {args.out}: {err}") from None
     # as shipped (float16-rounded) unless --float32 asks for the weights as trained (a diagnostic)

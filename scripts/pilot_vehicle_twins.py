@@ -58,7 +58,6 @@ from safetensors.torch import load_file, save_file  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from tokenbench.atomic import atomic_path, atomic_write_bytes  # noqa: E402
-from tokenbench.model.build import build_mllm  # noqa: E402
 from tokenbench.model.mllm import DrivingMLLM  # noqa: E402
 from tokenbench.profiles import get_profile  # noqa: E402
 from tokenbench.sim import dataset  # noqa: E402
@@ -71,6 +70,7 @@ from tokenbench.train.balance import sample_weights  # noqa: E402
 from tokenbench.train.checkpoints import load_prefixed, prefixed  # noqa: E402
 from tokenbench.train.collect import load_all  # noqa: E402
 from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store  # noqa: E402
+from tokenbench.train.loading import load_mllm  # noqa: E402
 from tokenbench.train.recipe import Recipe  # noqa: E402
 from tokenbench.train.ship import as_shipped  # noqa: E402
 from tokenbench.train.weights_dirs import PACKAGED_WEIGHTS  # noqa: E402
@@ -126,7 +126,7 @@ def collect(args: argparse.Namespace) -> None:
 
     torch.set_num_threads(1)
     recipe, profile = recipe_and_profile(args.profile)
-    learner = build_model_policy("all", profile=profile, weights=args.weights, train_missing=False,
+    learner = build_model_policy("all", profile=profile, weights=args.weights,
                                  seed=recipe.seed)
     policy = ExpertLabelledTwins(learner, keep_frames=True)
     jobs = []
@@ -197,7 +197,7 @@ def train(args: argparse.Namespace) -> None:
         if have != want:
             raise SystemExit(f"{args.out}: {have} {part} episodes, expected {want}: finish `collect` first")
     torch.set_num_threads(args.threads)
-    model = build_mllm(profile, "all", weights=args.weights)
+    model = load_mllm(profile, "all", weights=args.weights)
     hold_out = args.every if args.arm == "fit" else None
     bank, samples = build_samples(model, profile, recipe, data_dirs(args.out, "real"), hold_out)
     if args.arm in ("twins", "fit"):
@@ -232,7 +232,7 @@ def load_arm(args: argparse.Namespace) -> DrivingMLLM:
         raise SystemExit(f"{path} was trained from another all-token model "
                          f"({meta.get('source_all_token')}), not {args.weights}'s")
     _, profile = recipe_and_profile(args.profile)
-    model = build_mllm(profile, "all", weights=args.weights)
+    model = load_mllm(profile, "all", weights=args.weights)
     tensors = load_file(str(path))
     for name in ("projector", "head", "llm"):
         load_prefixed(getattr(model, name), tensors, name, path)
@@ -294,7 +294,7 @@ def pairs(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
     if args.arm == "shipped":
         _, profile = recipe_and_profile(args.profile)
-        model = build_mllm(profile, "all", weights=args.weights).eval()
+        model = load_mllm(profile, "all", weights=args.weights).eval()
     else:
         model = load_arm(args)
     row = {"arm": args.arm, **pairs_row(model, args.out, args.profile, args.every, args.offset)}

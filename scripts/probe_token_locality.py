@@ -46,10 +46,10 @@ import torch.nn.functional as F
 from torch import Tensor
 from tqdm import tqdm
 
-from tokenbench.model.build import build_mllm
 from tokenbench.sim.dataset import load_episodes
 from tokenbench.train import weights_dir
 from tokenbench.train.data import FrameStore
+from tokenbench.train.loading import load_mllm
 
 TARGETS = ("speed", "plan, lateral", "plan, beyond speed")
 STAGES = ("fusion input", "after layer 1", "encoder output")
@@ -217,7 +217,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="also write the result as JSON here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    model = build_mllm(args.profile, weights=args.weights or weights_dir(args.profile))
+    model = load_mllm(args.profile, weights=args.weights or weights_dir(args.profile))
     if not 0 < args.k <= model.encoder.tokens_per_frame:
         raise SystemExit(f"--k must be in 1..{model.encoder.tokens_per_frame}, got {args.k}")
     result = probe(model.encoder.eval(), split_stores(args.data), args.k, args.draws, args.seed)

@@ -118,7 +118,7 @@ def drive(args: argparse.Namespace) -> None:
               "weights": args.weights, "track": args.track, "seed": args.seed,
               "policy_seed": args.policy_seed}
     learner = build_model_policy(args.reducer, args.budget, profile=args.profile, weights=args.weights,
-                                 train_missing=False, seed=args.policy_seed)
+                                 seed=args.policy_seed)
     # the same model and seed: a stochastic reducer draws the same tokens for both copies each step
     learner_free = ModelPolicy(learner.model, seed=learner.seed, name=learner.name)
     drive_probe(learner, learner_free, args.track, args.routes.split(",") if args.routes else None,

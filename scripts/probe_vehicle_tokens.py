@@ -56,11 +56,11 @@ from torch import Tensor
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 from tokenbench.atomic import atomic_write_bytes  # noqa: E402
-from tokenbench.model.build import build_mllm  # noqa: E402
 from tokenbench.profiles import get_profile  # noqa: E402
 from tokenbench.train.checkpoints import load_prefixed, read_meta  # noqa: E402
 from tokenbench.train.collect import load_all  # noqa: E402
 from tokenbench.train.data import FeatureBank, FrameStore, SampleSet, encode_store  # noqa: E402
+from tokenbench.train.loading import load_mllm  # noqa: E402
 from tokenbench.train.recipe import Recipe  # noqa: E402
 from tokenbench.train.weights_dirs import PACKAGED_WEIGHTS  # noqa: E402
 
@@ -362,7 +362,7 @@ def probe(out: Path, weights: Path, profile_name: str, every: int, threads: int,
     torch.set_num_threads(threads)
     profile = get_profile(profile_name)
     recipe = Recipe.for_profile(profile)
-    model = build_mllm(profile, "all", weights=weights).eval()
+    model = load_mllm(profile, "all", weights=weights).eval()
     encoder_record = None if encoder is None else swap_encoder(model, encoder, profile_name)
     episodes = load_pairs(out)
     index = split_episodes(len(episodes["real"]), every)

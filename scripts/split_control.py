@@ -45,7 +45,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     model = build_model_policy(args.reducer, args.budget, profile=args.profile, weights=args.weights,
-                               train_missing=False, seed=args.seed)
+                               seed=args.seed)
     policy = SplitControlPolicy(model, path_from=args.path_from)
     config = {"reducer": args.reducer, "budget": args.budget, "profile": args.profile,
               "weights": args.weights, "path_from": args.path_from}

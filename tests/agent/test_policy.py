@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from tokenbench.agent import ModelPolicy, build_model_policy
-from tokenbench.model import build_mllm
 from tokenbench.profiles import get_profile
 from tokenbench.sim.policy import Observation, Policy
 from tokenbench.train import ensure_trained
 from tokenbench.train.checkpoints import CheckpointError
+from tokenbench.train.loading import load_mllm
 from tokenbench.train.synthetic import write_synthetic_episodes
 
 P = get_profile("smoke")
@@ -76,9 +76,53 @@ def test_stochastic_reducer_is_seeded_per_route_and_step(weights):
 def test_missing_weights_and_bad_observations_are_clear_errors(weights):
     with pytest.raises(CheckpointError, match="tokenbench train"):
         build_model_policy("tome", profile=P, weights=weights)
-    policy = ModelPolicy(build_mllm(P, "all", weights=weights))
+    policy = ModelPolicy(load_mllm(P, "all", weights=weights))
     policy.reset(None)
     bad = next(observations(1))
     bad.bev = bad.bev[:2]
     with pytest.raises(ValueError, match="sensor spec"):
         policy.act(bad)
+
+
+def test_llm_argument_forms():
+    from tokenbench.agent.policy import llm_arguments
+
+    assert llm_arguments(None) == (None, "base")
+    assert llm_arguments("base") == (None, "base")
+    assert llm_arguments("large") == (None, "large")
+    assert llm_arguments("/ckpt/qwen") == ("/ckpt/qwen", "base")
+
+
+def test_drive_command_trains_what_is_missing_only_without_weights(monkeypatch, tmp_path):
+    """`tokenbench drive` (not the agent) calls ensure_trained first when no --weights is given, and
+    passes the folder it returns to the agent; with --weights it trains nothing."""
+    import argparse
+
+    import tokenbench.agent
+    import tokenbench.train
+    from tokenbench.commands import drive
+
+    calls = {}
+
+    def fake_ensure(profile, reducers, protocol, **kw):
+        calls["ensure"] = (profile, reducers, protocol, kw)
+        return tmp_path / "trained"
+
+    def fake_policy(**kw):
+        calls["policy"] = kw
+        return object()
+
+    monkeypatch.setattr(tokenbench.train, "ensure_trained", fake_ensure)
+    monkeypatch.setattr(tokenbench.agent, "build_model_policy", fake_policy)
+    args = argparse.Namespace(agent=None, reducer="random", budget=30, profile="smoke", protocol="finetune",
+                              weights=None, llm="large", device="cpu", seed=0, replicate=1)
+    _, config = drive.build_policy(args)
+    profile, reducers, protocol, kw = calls["ensure"]
+    assert (profile, reducers, protocol) == ("smoke", ["random"], "finetune")
+    assert kw["budget"] == 30 and kw["llm"] is None and kw["llm_size"] == "large" and kw["replicate"] == 1
+    assert calls["policy"]["weights"] == tmp_path / "trained"
+    assert config["weights"] is None  # the record keeps what was asked for
+    calls.clear()
+    args.weights = tmp_path / "given"
+    drive.build_policy(args)
+    assert "ensure" not in calls and calls["policy"]["weights"] == tmp_path / "given"

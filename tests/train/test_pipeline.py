@@ -19,6 +19,7 @@ from tokenbench.train.checkpoints import (
     report_path,
     save_checkpoint,
 )
+from tokenbench.train.loading import load_mllm
 from tokenbench.train.loop import fit
 from tokenbench.train.recipe import OptimRecipe, Recipe
 from tokenbench.train.synthetic import write_synthetic_episodes
@@ -63,7 +64,7 @@ def test_finished_stages_are_skipped_and_never_rewritten(trained):
 
 def test_loaded_model_has_the_trained_weights(trained):
     _, w = trained
-    model = build_mllm(P, "storm", weights=w)
+    model = load_mllm(P, "storm", weights=w)
     stored = load_file(str(adapt_path(w, "proxy", "storm", P.budget)))
     torch.testing.assert_close(model.head.net[0].weight, stored["head.net.0.weight"])
     torch.testing.assert_close(model.reducer.input_norm.weight, stored["reducer.input_norm.weight"])
@@ -76,11 +77,11 @@ def test_checkpoint_from_another_config_is_refused(trained):
     data, w = trained
     changed = dataclasses.replace(P, train={**P.train, "adapt": {**P.train["adapt"], "steps": 5}})
     with pytest.raises(CheckpointError, match="config hash"):
-        build_mllm(changed, "storm", weights=w)
+        load_mllm(changed, "storm", weights=w)
     with pytest.raises(CheckpointError, match="config hash"):
         ensure_trained(changed, ["storm"], "finetune", data_dir=data, weights_dir=w, progress=False)
     # the encoder and all-token checkpoints do not depend on the adaptation recipe: still loadable
-    assert build_mllm(changed, "all", weights=w).reducer.id == "all"
+    assert load_mllm(changed, "all", weights=w).reducer.id == "all"
 
 
 def test_loading_never_unpickles(trained, monkeypatch):
@@ -93,7 +94,7 @@ def test_loading_never_unpickles(trained, monkeypatch):
     monkeypatch.setattr(pickle, "load", refuse)
     monkeypatch.setattr(pickle, "loads", refuse)
     for reducer in REDUCERS:
-        build_mllm(P, reducer, weights=w)
+        load_mllm(P, reducer, weights=w)
     assert all(f.suffix in (".safetensors", ".json") for f in w.rglob("*") if f.is_file())
 
 
@@ -101,13 +102,13 @@ def test_plug_protocol_takes_training_free_reducers_only(trained):
     data, w = trained
     with pytest.raises(ValueError, match="learned"):
         ensure_trained(P, ["storm"], "plug", data_dir=data, weights_dir=w, progress=False)
-    plugged = build_mllm(P, "tome", weights=w, protocol="plug")
-    base = build_mllm(P, "all", weights=w)
+    plugged = load_mllm(P, "tome", weights=w, protocol="plug")
+    base = load_mllm(P, "all", weights=w)
     torch.testing.assert_close(plugged.head.net[0].weight, base.head.net[0].weight)
     with pytest.raises(CheckpointError, match="learned"):
-        build_mllm(P, "storm", weights=w, protocol="plug")
+        load_mllm(P, "storm", weights=w, protocol="plug")
     with pytest.raises(CheckpointError, match="tokenbench train"):
-        build_mllm(P, "tome", weights=w)  # no adapted ToMe in this directory
+        load_mllm(P, "tome", weights=w)  # no adapted ToMe in this directory
 
 
 def test_cli_train_and_bad_input(trained, capsys):
@@ -180,7 +181,7 @@ def test_hf_checkpoint_is_frozen_from_the_start(trained, tmp_path, tiny_hf_llm):
         progress=False,
         llm=tmp_path / "llama",
     )
-    model = build_mllm(P, "random", weights=w, llm_path=tmp_path / "llama")
+    model = load_mllm(P, "random", weights=w, llm_path=tmp_path / "llama")
     stored = load_file(str(all_token_path(w, model.llm_tag)))
     assert not any(k.startswith("llm.") for k in stored)  # only projector + head were trained
     for name, value in model.llm.state_dict().items():
@@ -196,7 +197,7 @@ def test_large_proxy_llm_trains_beside_the_base_one(trained, tmp_path):
         P, ["all", "random"], "finetune", data_dir=data, weights_dir=tmp_path / "w", progress=False,
         llm_size="large",
     )
-    model = build_mllm(P, "random", weights=w, llm_size="large")
+    model = load_mllm(P, "random", weights=w, llm_size="large")
     assert model.llm_tag == "proxy-large"
     assert all_token_path(w, "proxy-large").is_file()
     assert adapt_path(w, "proxy-large", "random", P.budget).is_file()
@@ -211,7 +212,7 @@ def test_large_proxy_llm_trains_beside_the_base_one(trained, tmp_path):
         wp = model.stream_step(**model.example_inputs(), generator=torch.Generator().manual_seed(0))
     assert tuple(wp.shape) == (1, 10, 2)
     with pytest.raises(CheckpointError):
-        build_mllm(P, "random", weights=w)  # the base LLM's checkpoints are not there
+        load_mllm(P, "random", weights=w)  # the base LLM's checkpoints are not there
 
 
 def test_shipped_float16_copies_load_with_the_same_hash(trained, tmp_path):
@@ -220,8 +221,8 @@ def test_shipped_float16_copies_load_with_the_same_hash(trained, tmp_path):
     _, w = trained
     dest = ship(w, "smoke", dest=tmp_path / "shipped")
     assert json.loads((dest / "config.json").read_text())["profile_config_hash"] == P.config_hash()
-    shipped = build_mllm(P, "storm", weights=dest)
-    original = build_mllm(P, "storm", weights=w)
+    shipped = load_mllm(P, "storm", weights=dest)
+    original = load_mllm(P, "storm", weights=w)
     torch.testing.assert_close(shipped.head.net[0].weight, original.head.net[0].weight, rtol=1e-3, atol=1e-3)
     assert (
         load_file(str(adapt_path(dest, "proxy", "storm", P.budget)))["head.net.0.weight"].dtype
@@ -262,7 +263,7 @@ def test_what_the_shipped_weights_lack_is_trained_outside_the_package(packaged_s
     before = {f: f.stat().st_mtime_ns for f in root.rglob("*.safetensors")}
     assert ensure_trained(P, ["random"], "finetune", data_dir=data, progress=False, budget=10) == root
     assert {f: f.stat().st_mtime_ns for f in root.rglob("*.safetensors")} == before
-    build_mllm(P, "random", 10, weights=root)  # loads: the copy and the new checkpoint agree
+    load_mllm(P, "random", 10, weights=root)  # loads: the copy and the new checkpoint agree
 
 
 def test_dagger_round_trains_on_from_behaviour_cloning(trained):
@@ -501,7 +502,7 @@ def test_stale_copies_of_shipped_weights_are_replaced_and_trained_ones_kept(pack
     assert weights_dirs.user_weights_dir(P, packaged / "smoke") == root
     assert stale.read_bytes() == encoder_path(packaged / "smoke").read_bytes()
     assert trained_here.stat().st_mtime_ns == mtime  # trained here (no stored_dtype): never touched
-    build_mllm(P, "random", 10, weights=root)
+    load_mllm(P, "random", 10, weights=root)
 
 
 def test_maneuver_variants_pilot_script_runs_on_the_smoke_model(trained, load_script, tmp_path, monkeypatch):
@@ -1056,14 +1057,14 @@ def test_training_replicate_refits_what_the_seed_refit_pilot_refits(trained, loa
     rep2 = Trainer(P, root, data, None, "base", progress=False, replicate=2)
     assert own.encoder_ckpt() == rep1.encoder_ckpt() and own.round_ckpt(0) == rep1.round_ckpt(0)
     assert len({own.all_token_ckpt()[1], rep1.all_token_ckpt()[1], rep2.all_token_ckpt()[1]}) == 3
-    m1, m0 = build_mllm(P, "storm", weights=root, replicate=1), build_mllm(P, "storm", weights=root)
+    m1, m0 = load_mllm(P, "storm", weights=root, replicate=1), load_mllm(P, "storm", weights=root)
     s1, s0 = m1.state_dict(), m0.state_dict()
     assert any(not torch.equal(s1[k], s0[k]) for k in s1 if k.startswith("llm."))
     shutil.copyfile(mine["all"], all_token_path(root, "proxy", 2))  # replicate 1's file under 2's name
     with pytest.raises(CheckpointError):
-        build_mllm(P, "all", weights=root, replicate=2)
+        load_mllm(P, "all", weights=root, replicate=2)
     with pytest.raises(CheckpointError, match="--replicate 3"):
-        build_mllm(P, "all", weights=root, replicate=3)
+        load_mllm(P, "all", weights=root, replicate=3)
 
 
 def test_replicate_needs_a_dagger_round_and_a_non_negative_number(trained, capsys):

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from tokenbench.model.build import build_mllm, resolve_profile
+from tokenbench.model.build import resolve_profile
 from tokenbench.model.mllm import DrivingMLLM
 from tokenbench.model.stream import StreamingDriver
 from tokenbench.profiles import Profile
@@ -73,6 +73,14 @@ class ModelPolicy:
         return wp
 
 
+def llm_arguments(llm: str | Path | None) -> tuple[Path | str | None, str]:
+    """`--llm` as (llm_path, llm_size): None / "base" -> the profile's proxy LLM, "large" ->
+    profile.llm_large, anything else a local HF checkpoint path (frozen)."""
+    if llm is None or str(llm) in ("base", "large"):
+        return None, "base" if llm is None else str(llm)
+    return llm, "base"
+
+
 def build_model_policy(
     reducer: str = "all",
     budget: int | None = None,
@@ -83,34 +91,25 @@ def build_model_policy(
     llm: str | Path | None = None,
     device: str | torch.device = "cpu",
     seed: int = 0,
-    train_missing: bool = True,
     replicate: int = 0,
 ) -> ModelPolicy:
     """The trained model for (reducer, budget) under `protocol`, wrapped as a Policy.
 
-    replicate: a training replicate S > 0 (docs/model.md "Training replicates"): its refitted last DAgger
-    round and stage 3 (trained first when missing and `train_missing`); 0 = the recipe's own training.
-
-    weights: a weights directory; None = tokenbench.train.weights_dir(profile), training whatever is missing
-    there first when `train_missing` (a no-op with the shipped default weights at the profile's budget).
-    llm: None / "base" (the profile's proxy LLM), "large" (profile.llm_large) or a local HF checkpoint path.
+    weights: a weights directory; None = the profile's (tokenbench.train.weights_dir). Nothing is trained
+    here: a missing checkpoint is a CheckpointError naming the `tokenbench train` command
+    (`tokenbench drive` trains what is missing first: tokenbench.commands.drive).
+    replicate: a training replicate S > 0 (docs/model.md "Training replicates"); 0 = the recipe's own.
+    llm: see `llm_arguments`.
     """
-    prof = resolve_profile(profile)
-    budget = prof.budget if budget is None else int(budget)
-    llm_path, llm_size = (None, str(llm)) if llm is None or str(llm) in ("base", "large") else (llm, "base")
-    llm_size = "base" if llm is None else llm_size
-    if weights is None:
-        from tokenbench.train import ensure_trained, weights_dir
+    # imported here: training drives this policy (DAgger), so tokenbench.train imports this package
+    from tokenbench.train.loading import load_mllm
+    from tokenbench.train.weights_dirs import default_weights_dir
 
-        weights = weights_dir(prof)
-        if train_missing:
-            weights = ensure_trained(
-                prof, [reducer], protocol, weights_dir=weights, budget=budget, llm=llm_path,
-                llm_size=llm_size, replicate=replicate,
-            )
-    model = build_mllm(
-        prof, reducer, budget, weights=weights, llm_path=llm_path, protocol=protocol, llm_size=llm_size,
-        replicate=replicate,
+    prof = resolve_profile(profile)
+    llm_path, llm_size = llm_arguments(llm)
+    model = load_mllm(
+        prof, reducer, budget, weights=default_weights_dir(prof) if weights is None else weights,
+        llm_path=llm_path, protocol=protocol, llm_size=llm_size, replicate=replicate,
     )
     model.to(device)
     return ModelPolicy(model, seed=seed)

@@ -68,8 +68,18 @@ def build_policy(args: argparse.Namespace) -> tuple[Policy, dict[str, Any]]:
                          f"here ({err})") from err
     protocol = args.protocol
     try:
+        weights = args.weights
+        if weights is None:  # the profile's weights: train what this cell lacks first (a no-op for the
+            # shipped default weights at the profile's budget); trained beside a copy, never in the package
+            from ..agent.policy import llm_arguments
+            from ..train import ensure_trained, weights_dir
+
+            llm_path, llm_size = llm_arguments(args.llm)
+            weights = ensure_trained(args.profile, [args.reducer], protocol,
+                                     weights_dir=weights_dir(args.profile), budget=args.budget,
+                                     llm=llm_path, llm_size=llm_size, replicate=args.replicate)
         policy = build_model_policy(reducer=args.reducer, budget=args.budget, profile=args.profile,
-                                    protocol=protocol, weights=args.weights, llm=args.llm, device=args.device,
+                                    protocol=protocol, weights=weights, llm=args.llm, device=args.device,
                                     seed=args.seed, replicate=args.replicate)
     except (ValueError, FileNotFoundError) as err:
         raise UsageError(f"cannot build the model agent: {err}") from err

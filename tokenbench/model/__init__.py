@@ -1,7 +1,8 @@
 """The shared driving MLLM: encoder -> reducer -> projector -> LLM -> waypoint head (SToRM §III).
 
     from tokenbench.model import build_mllm
-    model = build_mllm("default", reducer="storm", budget=120, weights=DIR)
+    model = build_mllm("default", reducer="storm", budget=120)   # random init; trained weights:
+    # tokenbench.train.loading.load_mllm("default", reducer="storm", budget=120, weights=DIR)
     frame = model.encode_frame(rgb, bev, speed)              # FrameTokens [B, N, ...]
     wp = model.forward_tokens(frames, text_ids, text_mask)    # [B, 10, 2]
     wp = model.stream_step(**model.example_inputs())          # one streaming step

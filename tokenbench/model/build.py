@@ -1,8 +1,10 @@
-"""`build_mllm`: assemble a DrivingMLLM for a profile, a reducer and an LLM, optionally with trained weights.
+"""`build_mllm`: assemble a DrivingMLLM for a profile, a reducer and an LLM, randomly initialised.
 
-    build_mllm("default", reducer="storm", budget=120, weights=DIR)   # trained model (finetune protocol)
-    build_mllm("default", reducer="tome", weights=DIR, protocol="plug")  # all-token model + ToMe, no training
-    build_mllm(profile)                                                # randomly initialised (cost counting)
+    build_mllm("default", reducer="storm", budget=120)   # the architecture (cost counting, training's start)
+
+The model knows nothing of training: trained weights are loaded by
+`tokenbench.train.loading.load_mllm`, which builds through this function and then loads each
+checkpoint (its format and config hashes belong to training).
 
 LLM choice: `llm_path` (a local HF checkpoint, frozen) or `llm_size` "base" (profile.llm) / "large"
 (profile.llm_large, the stand-in for the paper's larger scale). The reducer is built with the profile's
@@ -20,7 +22,7 @@ import torch
 from torch import nn
 
 import reducers
-from tokenbench.profiles import PROTOCOLS, Profile, get_profile
+from tokenbench.profiles import Profile, get_profile
 
 from .encoder import DrivingEncoder, EncoderConfig
 from .head import WaypointHead
@@ -107,19 +109,13 @@ def build_mllm(
     profile: str | Profile,
     reducer: str = "all",
     budget: int | None = None,
-    weights: Path | str | None = None,
     llm_path: Path | str | None = None,
     *,
-    protocol: str = "finetune",
     llm_size: str = "base",
     seed: int = 0,
-    replicate: int = 0,
 ) -> DrivingMLLM:
-    """A DrivingMLLM (eval mode; encoder and LLM frozen). See the module docstring. `replicate`: which
-    training replicate's checkpoints `weights` are loaded from (0: the recipe's own)."""
+    """A randomly initialised DrivingMLLM (eval mode; encoder and LLM frozen). See the module docstring."""
     prof = resolve_profile(profile)
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r} (choose {', '.join(PROTOCOLS)})")
     budget = prof.budget if budget is None else int(budget)
     choice = LLMChoice.parse(llm_path, llm_size)
     with torch.random.fork_rng(devices=[]):
@@ -135,8 +131,4 @@ def build_mllm(
     model.llm_tag = llm_tag(llm, choice)
     freeze(model.encoder)
     freeze(model.llm)
-    if weights is not None:
-        from tokenbench.train.loading import load_weights
-
-        load_weights(model, Path(weights), protocol=protocol, replicate=replicate)
     return model.eval()

@@ -305,7 +305,7 @@ class TokenbenchEvaluator:
             weights = self.runtime.get("weights") or None
             self._policies[key] = agent.build_model_policy(
                 reducer, budget, profile=self.config.profile, protocol=self.config.protocol,
-                weights=weights, device=self.config.device, seed=self.config.seed, train_missing=False,
+                weights=weights, device=self.config.device, seed=self.config.seed,
                 replicate=replicate,
             )
         return self._policies[key]

@@ -1,5 +1,8 @@
 """Load trained weights into a DrivingMLLM, checking each checkpoint's config hash (safetensors only).
 
+    load_mllm("default", reducer="storm", budget=120, weights=DIR)                # finetune protocol
+    load_mllm("default", reducer="tome", weights=DIR, protocol="plug")  # all-token model + ToMe, no training
+
 protocol "finetune": encoder + all-token LLM, then the reducer's stage-3 checkpoint (projector, head and
                   the reducer's parameters); for `all` the all-token model is the reducer's model.
 protocol "plug":  encoder + the all-token model (LLM, projector, head) with a training-free reducer
@@ -12,7 +15,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from tokenbench.model.build import build_mllm
 from tokenbench.model.mllm import DrivingMLLM
+from tokenbench.profiles import PROTOCOLS, Profile
 
 from .checkpoints import (
     CheckpointError,
@@ -35,9 +40,30 @@ def _missing(path: Path, what: str, model: DrivingMLLM, root: Path, replicate: i
     )
 
 
+def load_mllm(
+    profile: str | Profile,
+    reducer: str = "all",
+    budget: int | None = None,
+    *,
+    weights: Path | str,
+    llm_path: Path | str | None = None,
+    protocol: str = "finetune",
+    llm_size: str = "base",
+    seed: int = 0,
+    replicate: int = 0,
+) -> DrivingMLLM:
+    """The trained DrivingMLLM: `build_mllm(profile, reducer, budget, llm_path, llm_size=, seed=)`
+    with the checkpoints under `weights` loaded for `protocol` and `replicate` (module docstring)."""
+    model = build_mllm(profile, reducer, budget, llm_path, llm_size=llm_size, seed=seed)
+    return load_weights(model, Path(weights), protocol=protocol, replicate=replicate).eval()
+
+
 def load_weights(
     model: DrivingMLLM, root: Path, protocol: str = "finetune", replicate: int = 0
 ) -> DrivingMLLM:
+    """Load the checkpoints under `root` into `model` in place (and return it); see the module docstring."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r} (choose {', '.join(PROTOCOLS)})")
     recipe = Recipe.for_profile(model.profile).for_replicate(replicate)
     root = Path(root)
     enc = encoder_path(root)
