@@ -170,6 +170,11 @@ class Reducer(nn.Module):
         """
         return 0
 
+    def importance_predictor_macs(self, T: int, N: int, D: int) -> int | None:
+        """MACs of the reducer's learned importance predictor alone (batch 1, as `macs`), or None when
+        it has none. Reports plot it against T (SToRM Table VI); a subclass with a predictor overrides."""
+        return None
+
     def required_signals(self, training: bool) -> frozenset[str]:
         return self.signals | (self.train_signals if training else frozenset())
 

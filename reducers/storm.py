@@ -145,12 +145,15 @@ class SToRM(Reducer):
         ctx.source_map = source_map(split, weights, n)[:, valid]
         return merged[:, valid]
 
+    def importance_predictor_macs(self, T: int, N: int, D: int) -> int:
+        """The importance predictor's MACs alone (eqs. 2-8), batch 1: what Table VI's scaling is about."""
+        v, cfg = self.variant, self.predictor.cfg
+        return predictor_macs(v.predictor, v.window, T, N, D, depth=cfg.depth, radius=cfg.radius,
+                              ffn_ratio=cfg.ffn_ratio)
+
     def macs(self, T: int, N: int, D: int) -> int:
         """Predictor + ACM multiply-accumulates of one call, batch 1 (norms, elementwise ops not counted)."""
-        v = self.variant
-        cfg = self.predictor.cfg
-        total = predictor_macs(v.predictor, v.window, T, N, D, depth=cfg.depth, radius=cfg.radius,
-                               ffn_ratio=cfg.ffn_ratio)
+        total = self.importance_predictor_macs(T, N, D)
         if self.acm is not None:
             total += acm_macs(T, N, D, self.acm.head_dim, frame_budgets(self.budget, T))
         return total

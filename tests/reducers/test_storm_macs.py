@@ -51,6 +51,22 @@ def test_reducer_macs_equal_fvcore(rid):
     assert r.macs(T, N, D) == fvcore_macs(ReduceCall(r, T, N), torch.randn(1, T * N, D))
 
 
+@pytest.mark.parametrize("rid", STORM_IDS)
+def test_importance_predictor_macs_are_the_predictors_alone(rid):
+    """What a report plots against T (Table VI): the predictor module's own count, the rest is the ACM."""
+    T, N, D, budget = 4, 9, 16, 10
+    r = reducers.create(rid, budget=budget, dim=D, frames=T, tokens_per_frame=N)
+    assert r.importance_predictor_macs(T, N, D) == r.predictor.macs()
+    v = r.variant
+    assert r.importance_predictor_macs(T, N, D) == predictor_macs(v.predictor, v.window, T, N, D)
+    assert r.macs(T, N, D) >= r.importance_predictor_macs(T, N, D)
+
+
+def test_reducers_without_a_predictor_report_none():
+    assert reducers.create("tome", budget=10, dim=16, frames=4, tokens_per_frame=9
+                           ).importance_predictor_macs(4, 9, 16) is None
+
+
 def test_paper_geometry_matches_the_notes_arithmetic():
     # storm-notes.md: windowed token mixing 30 x (600*300*256 + 100*600*256) and channel mixing
     # 3000 x 2*256*512 per block, 4 blocks (+ W5: 3000 x 256).

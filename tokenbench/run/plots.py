@@ -2,9 +2,9 @@
 
     pareto.png              DS against TFLOPs per (reducer, budget), log x, with the Pareto front
     budget_sweep.png        DS against budget per reducer (only for a sweep)
-    predictor_complexity.png  predictor MACs against T for the sliding window vs none (SToRM Table VI,
-                            measured from reducer.macs(T, N, D) of `storm` / `storm-nowindow` and the
-                            Transformer variants, at the run's N and D)
+    predictor_complexity.png  importance-predictor MACs against T (SToRM Table VI: sliding window vs none),
+                            from `importance_predictor_macs(T, N, D)` of every registered reducer that
+                            has a learned predictor, at the paper's N and D
     kept_tokens.png         one frame's BEV with the tokens each reducer kept (ctx.source_index); drawn by
                             the run (it needs the model), not by `tokenbench report`
 
@@ -22,9 +22,7 @@ import pandas as pd
 
 from tokenbench.atomic import atomic_path, atomic_write_text
 
-COMPLEXITY_IDS = ("storm", "storm-nowindow", "storm-transformer", "storm-transformer-nowindow")
 COMPLEXITY_T = (2, 4, 8, 16, 30)  # up to the paper's T = 30
-ANCHORS_PER_FRAME = 4  # SToRM's K (§IV-A3): the budget at T frames is 4*T
 KEPT_PNG, KEPT_MISSING = "kept_tokens.png", "kept_tokens.missing.txt"
 
 
@@ -106,47 +104,44 @@ def plot_budget_sweep(df: pd.DataFrame, track: str, path: Path) -> bool:
     return True
 
 
-SWEEP_DESIGNS = {"mixer+window": "storm", "mixer": "storm-nowindow",
-                 "transformer+window": "storm-transformer", "transformer": "storm-transformer-nowindow"}
+def has_importance_predictor(cls: type) -> bool:
+    import reducers
+
+    return cls.importance_predictor_macs is not reducers.Reducer.importance_predictor_macs
 
 
 def predictor_complexity(N: int, D: int, Ts: tuple[int, ...] = COMPLEXITY_T
                          ) -> tuple[dict[str, list[int]], str]:
-    """reducer id -> predictor MACs at each T, and where the numbers come from.
-
-    Prefers the SToRM code's own predictor sweep (`reducers.storm_predictor.predictor_cost_sweep`: the
-    importance predictor alone, which is what Table VI is about); otherwise the whole reducer's
-    `macs(T, N, D)` (predictor + ACM) at budget 4*T for the registered `storm*` variants.
-    """
-    try:
-        from reducers.storm_predictor import predictor_cost_sweep
-    except ImportError:
-        predictor_cost_sweep = None
-    if predictor_cost_sweep is not None:
-        out: dict[str, list[int]] = {}
-        for row in predictor_cost_sweep(frames=Ts, tokens_per_frame=N, dim=D):
-            out.setdefault(SWEEP_DESIGNS[str(row["design"])], []).append(int(row["macs"]))
-        return out, (f"`reducers.storm_predictor.predictor_cost_sweep(frames={list(Ts)}, "
-                     f"tokens_per_frame={N}, dim={D})`: the importance predictor alone")
+    """reducer id -> its importance predictor's MACs at each T, for every registered reducer that has
+    one (it overrides `Reducer.importance_predictor_macs`), and where the numbers come from."""
     import torch
 
     import reducers
 
-    out = {}
-    for rid in COMPLEXITY_IDS:
-        if rid not in reducers.available():
+    out: dict[str, list[int]] = {}
+    for rid in reducers.available():
+        if not has_importance_predictor(reducers.get_class(rid)):
             continue
-        with torch.device("meta"):  # macs() needs the shapes only; skip allocating and initialising weights
-            out[rid] = [int(reducers.create(rid, budget=ANCHORS_PER_FRAME * T, dim=D, frames=T,
-                                            tokens_per_frame=N).macs(T, N, D)) for T in Ts]
-    return out, (f"`reducers.create(id, budget=4*T, dim={D}, frames=T, tokens_per_frame={N})"
-                 f".macs(T, {N}, {D})`: the whole reducer (predictor + ACM)")
+        with torch.device("meta"):  # the count needs shapes only; skip allocating and initialising weights
+            out[rid] = [int(reducers.create(rid, budget=T, dim=D, frames=T, tokens_per_frame=N)
+                            .importance_predictor_macs(T, N, D)) for T in Ts]
+    return out, (f"`reducers.create(id, budget=T, dim={D}, frames=T, tokens_per_frame={N})"
+                 f".importance_predictor_macs(T, {N}, {D})`: the importance predictor alone")
+
+
+def same_curves(macs: dict[str, list[int]]) -> dict[str, list[int]]:
+    """Reducers with identical curves (variants sharing one predictor) as one line, ids joined."""
+    groups: dict[tuple[int, ...], list[str]] = {}
+    for rid, values in macs.items():
+        groups.setdefault(tuple(values), []).append(rid)
+    return {", ".join(ids): list(values) for values, ids in groups.items()}
 
 
 def plot_predictor_complexity(N: int, D: int, path: Path) -> tuple[bool, str]:
-    macs, source = predictor_complexity(N, D)
-    if not macs:
-        return False, "no `storm*` predictor variant is registered"
+    measured, source = predictor_complexity(N, D)
+    if not measured:
+        return False, "no registered reducer has a learned importance predictor"
+    macs = same_curves(measured)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     for rid, values in macs.items():
