@@ -1,8 +1,10 @@
 """The package layering the README promises, checked on every import statement (lazy ones included).
 
-reducers/ is usable on its own; the simulator knows nothing of models; the model knows nothing of
-training or of the simulator's loop (only its sensor contract, tokenbench.sim.spec, and the
-instruction bank its tokenizer is trained on); only the agent joins the model and the simulator.
+reducers/ is usable on its own; the simulator, controller and metrics know nothing of models; the
+model knows nothing of training or of the simulator's loop (only its sensor contract,
+tokenbench.sim.spec, and the instruction bank its tokenizer is trained on). Not checked here: the
+packages above the model (agent, train, run, commands) may use both the model and the simulator
+(training collects DAgger episodes through the agent; the agent is what drives the model).
 """
 
 from __future__ import annotations
@@ -56,6 +58,11 @@ def test_relative_imports_resolve() -> None:
     names = imported_modules(ROOT / "tokenbench" / "agent" / "policy.py")
     assert "tokenbench.model.build" in names
     assert "tokenbench.train.loading" in names  # a lazy import inside a function is still seen
+    assert "tokenbench.agent.policy" in imported_modules(ROOT / "tokenbench" / "agent" / "__init__.py")
+    drive = imported_modules(ROOT / "tokenbench" / "commands" / "drive.py")
+    assert "tokenbench.errors" in drive  # `from ..errors import UsageError`, module level
+    assert "tokenbench.agent.policy" in drive  # `from ..agent.policy import ...`, inside a function
+    assert "tokenbench.sim.policy.Policy" in drive  # `from ..sim.policy import Policy`: names recorded too
 
 
 @pytest.mark.parametrize("package", sorted(FORBIDDEN))
