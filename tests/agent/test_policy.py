@@ -76,6 +76,8 @@ def test_stochastic_reducer_is_seeded_per_route_and_step(weights):
 def test_missing_weights_and_bad_observations_are_clear_errors(weights):
     with pytest.raises(CheckpointError, match="tokenbench train"):
         build_model_policy("tome", profile=P, weights=weights)
+    with pytest.raises(ValueError, match="unknown protocol 'plugged'"):
+        load_mllm(P, "all", weights=weights, protocol="plugged")
     policy = ModelPolicy(load_mllm(P, "all", weights=weights))
     policy.reset(None)
     bad = next(observations(1))

@@ -54,16 +54,21 @@ def load_mllm(
 ) -> DrivingMLLM:
     """The trained DrivingMLLM: `build_mllm(profile, reducer, budget, llm_path, llm_size=, seed=)`
     with the checkpoints under `weights` loaded for `protocol` and `replicate` (module docstring)."""
+    check_protocol(protocol)  # before building: a typo should not cost a model build
     model = build_mllm(profile, reducer, budget, llm_path, llm_size=llm_size, seed=seed)
     return load_weights(model, Path(weights), protocol=protocol, replicate=replicate).eval()
+
+
+def check_protocol(protocol: str) -> None:
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r} (choose {', '.join(PROTOCOLS)})")
 
 
 def load_weights(
     model: DrivingMLLM, root: Path, protocol: str = "finetune", replicate: int = 0
 ) -> DrivingMLLM:
     """Load the checkpoints under `root` into `model` in place (and return it); see the module docstring."""
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r} (choose {', '.join(PROTOCOLS)})")
+    check_protocol(protocol)
     recipe = Recipe.for_profile(model.profile).for_replicate(replicate)
     root = Path(root)
     enc = encoder_path(root)
