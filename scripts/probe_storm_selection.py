@@ -1,0 +1,346 @@
+"""Why does SToRM @ 120 drive below `random`? Its supervision, its predictor's fit, or its output.
+
+SToRM keeps, per frame, the top-K tokens of a predictor trained (l1, lambda = 50) to imitate the
+pseudo-labels: the attention the visual tokens receive in the frozen LLM's last layer in an all-token
+pass (tokenbench.train.pseudo_labels). Over five trainings `random` @ 120 drove ahead of SToRM @ 120 in
+13 of 15 (training, track) pairs, and ahead of its anchors-only variant too (docs/results.md). This
+probe separates three suspects, every variant keeping K_t = `frame_budgets(120, 6)` = 20 tokens of each
+frame and every one plugged into the shipped all-token model unadapted (its projector and head, raw
+encoder tokens in, the same frozen LLM), so the variants differ in nothing but which tokens they keep:
+
+    label-top       per frame the K tokens with the largest pseudo-labels of *this step's* window,
+                    from an all-token pass of the same frozen model every step: exactly the selection
+                    SToRM's predictor is trained to imitate (an oracle of its target, not a method)
+    label-bottom    the K smallest pseudo-labels: the control (if it drives as well as label-top, the
+                    labels do not mark what the policy needs)
+    predictor-top   the shipped storm-anchors@120 predictor's top-K per frame (eq. 1 LayerNorm, the
+                    mixer, the same `split_anchors` rule), but the *raw* tokens passed on
+    storm-anchors   the shipped storm-anchors@120 reducer as it is: the same selection, its eq.-1
+                    LayerNorm'd tokens passed on (what its own adapted projector was trained on)
+
+`random` plugged in is `scripts/ablate_cell_coverage.py drive --variant independent --protocol plug`
+(the library's random, the same policy seed: reports/ablate-cell-coverage/). A diagnostic, not a
+benchmark row: no variant is registered.
+
+    python scripts/probe_storm_selection.py openloop --out OUT [--data DIR]
+    python scripts/probe_storm_selection.py drive --out OUT --variant V --track T --runs 3
+    python scripts/probe_storm_selection.py table --out OUT
+
+`openloop` writes OUT/openloop.json: on the held-out expert samples, each variant's open-loop error
+(plugged in), and how well the shipped SToRM predictors (storm, storm-anchors @ 120, after stage 3)
+fit the labels: the share of each frame's top-K label set they keep (chance K/N = 0.2) and the median
+Spearman correlation of scores and labels. `drive` writes OUT/drive-<variant>-<track>.json (resumable,
+the record of `tokenbench drive --json`); `table` prints both. Finished files are never overwritten.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+
+import reducers  # noqa: E402
+from reducers.api import Context, frame_budgets  # noqa: E402
+from reducers.storm import SToRM  # noqa: E402
+from reducers.storm_acm import gather_tokens, split_anchors  # noqa: E402
+from tokenbench.atomic import atomic_write_text  # noqa: E402
+
+VARIANTS = ("label-top", "label-bottom", "predictor-top", "storm-anchors")
+PREDICTORS = ("storm", "storm-anchors")  # shipped SToRM models whose predictor fit is measured
+TRACKS = ("tiny", "short", "long")
+
+
+def top_per_frame(tokens: Tensor, scores: Tensor, ctx: Context, budget: int) -> Tensor:
+    """tokens [B, T*N, D], scores [B, T*N] -> the K_t highest-scored tokens of each frame [B, budget, D]
+    (SToRM's categorisation rule, `split_anchors`: frame-major, ascending within a frame); sets
+    ctx.source_index."""
+    b, _, d = tokens.shape
+    t, n = ctx.T, ctx.N
+    split = split_anchors(scores.reshape(b, t, n), frame_budgets(budget, t))
+    kept = gather_tokens(tokens.reshape(b, t, n, d), split.anchor_index)
+    offsets = (torch.arange(t, device=tokens.device) * n)[None, :, None]
+    ctx.source_index = (split.anchor_index + offsets)[:, split.anchor_valid]
+    return kept[:, split.anchor_valid]
+
+
+class LabelSelect(reducers.Reducer):
+    """Keep each frame's K_t tokens with the largest (`end="top"`) or smallest (`"bottom"`)
+    ctx.pseudo_labels [B, T*N]. tokens [B, T*N, D] -> [B, budget, D]."""
+
+    id = "label-select"
+    signals = frozenset({"pseudo_labels"})
+    learned = False
+
+    def __init__(self, budget: int = 120, *, end: str = "top", **geometry) -> None:
+        super().__init__(budget, **geometry)
+        if end not in ("top", "bottom"):
+            raise ValueError(f"end must be 'top' or 'bottom', got {end!r}")
+        self.end = end
+
+    def _reduce(self, tokens: Tensor, ctx: Context) -> Tensor:
+        labels = ctx.pseudo_labels.float()
+        return top_per_frame(tokens, labels if self.end == "top" else -labels, ctx, self.budget)
+
+
+class PredictorSelect(reducers.Reducer):
+    """A trained SToRM's selection (eq. 1 LayerNorm, importance predictor, per-frame top-K) with the raw
+    tokens passed on instead of its LayerNorm'd ones. tokens [B, T*N, D] -> [B, budget, D]."""
+
+    id = "predictor-select"
+    learned = False
+
+    def __init__(self, storm: SToRM) -> None:
+        super().__init__(storm.budget, dim=storm.dim, frames=storm.frames,
+                         tokens_per_frame=storm.tokens_per_frame, text_dim=storm.text_dim,
+                         key_dim=storm.key_dim)
+        self.storm = storm
+
+    def _reduce(self, tokens: Tensor, ctx: Context) -> Tensor:
+        scores = self.storm.predictor(self.storm.input_norm(tokens))
+        return top_per_frame(tokens, scores, ctx, self.budget)
+
+
+def geometry_of(like: reducers.Reducer) -> dict:
+    return dict(dim=like.dim, frames=like.frames, tokens_per_frame=like.tokens_per_frame,
+                text_dim=like.text_dim, key_dim=like.key_dim)
+
+
+def variant_model(variant: str, all_token, storm_anchors):
+    """The all-token model (its projector and head) with the variant's reducer in place of `all`."""
+    from tokenbench.model.mllm import DrivingMLLM
+
+    if variant not in VARIANTS:
+        raise SystemExit(f"unknown variant {variant!r} (choose {', '.join(VARIANTS)})")
+    red = storm_anchors.reducer
+    if variant in ("label-top", "label-bottom"):
+        reducer = LabelSelect(red.budget, end=variant.split("-")[1], **geometry_of(red))
+    elif variant == "predictor-top":
+        reducer = PredictorSelect(red)
+    else:
+        reducer = red
+    model = DrivingMLLM(all_token.profile, all_token.encoder, reducer, all_token.projector,
+                        all_token.llm, all_token.head, all_token.tokenizer)
+    model.llm_choice, model.llm_tag = all_token.llm_choice, all_token.llm_tag
+    return model.eval()
+
+
+def needs_labels(variant: str) -> bool:
+    return variant.startswith("label-")
+
+
+def load_models(profile: str, weights: Path | None):
+    from tokenbench.train import weights_dir
+    from tokenbench.train.loading import load_mllm
+
+    root = weights or weights_dir(profile)
+    all_token = load_mllm(profile, "all", weights=root)
+    storms = {name: load_mllm(profile, name, 120, weights=root) for name in PREDICTORS}
+    return root, all_token, storms
+
+
+class LabelledDriver:
+    """tokenbench.model.stream.StreamingDriver with this step's pseudo-labels (an all-token pass of
+    `labeller` on the same window and instruction) handed to the model's reducer."""
+
+    def __init__(self, model, labeller, causal: str, normalise: str) -> None:
+        from tokenbench.model.stream import StreamingDriver
+
+        self.inner = StreamingDriver(model)
+        self.labeller, self.causal, self.normalise = labeller, causal, normalise
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    @torch.inference_mode()
+    def step(self, rgb, bev, speed: float, instruction: str, generator=None) -> np.ndarray:
+        from tokenbench.model.text import trim_padding
+        from tokenbench.train.pseudo_labels import pseudo_labels
+
+        d, dev = self.inner, self.inner.device
+        frame = d.model.encode_frame(
+            torch.as_tensor(np.ascontiguousarray(rgb), device=dev).unsqueeze(0),
+            torch.as_tensor(np.ascontiguousarray(bev), device=dev).unsqueeze(0),
+            torch.tensor([float(speed)], device=dev),
+        )
+        d.history.push(frame)
+        if instruction != d._text:
+            d._ids, d._mask = trim_padding(*d.model.encode_text([instruction]))
+            d._text = instruction
+        window = d.history.window()
+        labels = pseudo_labels(self.labeller, window, d._ids, d._mask, self.causal, self.normalise)
+        wp = d.model.forward_tokens(window, d._ids, d._mask, pseudo_labels=labels)
+        return wp[0].float().cpu().numpy().astype(np.float32)
+
+
+def spearman(a: Tensor, b: Tensor) -> Tensor:
+    """Row-wise Spearman correlation of a, b [S, M] (ties broken by order)."""
+    ra = a.argsort(1).argsort(1).float()
+    rb = b.argsort(1).argsort(1).float()
+    ra, rb = ra - ra.mean(1, keepdim=True), rb - rb.mean(1, keepdim=True)
+    return (ra * rb).sum(1) / (ra.norm(dim=1) * rb.norm(dim=1)).clamp_min(1e-12)
+
+
+def top_overlap(scores: Tensor, labels: Tensor, T: int, N: int, budget: int) -> float:
+    """Mean share of the per-frame top-K label sets that the per-frame top-K of `scores` keeps."""
+    budgets = frame_budgets(budget, T)
+    a = split_anchors(scores.reshape(-1, T, N), budgets)
+    b = split_anchors(labels.reshape(-1, T, N), budgets)
+    shared = total = 0
+    for t, k in enumerate(budgets):
+        x, y = a.anchor_index[:, t, :k], b.anchor_index[:, t, :k]
+        shared += int((x[:, :, None] == y[:, None, :]).any(-1).sum())
+        total += y.numel()
+    return shared / max(1, total)
+
+
+@torch.inference_mode()
+def openloop(args: argparse.Namespace) -> None:
+    from tokenbench.profiles import get_profile
+    from tokenbench.train.pseudo_labels import pseudo_labels
+    from tokenbench.train.trainer import Trainer, torch_threads
+    from tokenbench.train.weights_dirs import default_data_dir
+
+    path = args.out / "openloop.json"
+    if path.exists():
+        raise SystemExit(f"{path} exists: finished results are not overwritten")
+    prof = get_profile(args.profile)
+    root, all_token, storms = load_models(args.profile, args.weights)
+    trainer = Trainer(prof, root, args.data or default_data_dir(prof.name), None, "base", progress=True)
+    pseudo = trainer.recipe.pseudo
+    with torch_threads(args.threads):
+        trainer.encoder()  # the frozen encoder whose features the cache holds (checked by its hash)
+        bank, samples = trainer.bank("heldout"), trainer.samples("heldout")
+        labels, scores = [], {name: [] for name in PREDICTORS}
+        for s in range(0, len(samples), 32):
+            idx = torch.arange(s, min(s + 32, len(samples)))
+            window = bank.window(samples.frame_index[idx])
+            labels.append(pseudo_labels(all_token, window, samples.text_ids[idx], samples.text_mask[idx],
+                                        pseudo.causal, pseudo.normalise))
+            for name, model in storms.items():
+                red = model.reducer
+                scores[name].append(red.predictor(red.input_norm(window.tokens)).float())
+        labels_all = torch.cat(labels)
+        t, n = prof.frames, prof.tokens_per_frame
+        record: dict = {"samples": len(samples), "weights": str(root), "pseudo": pseudo.__dict__,
+                        "chance_overlap": frame_budgets(120, t)[0] / n, "predictors": {}, "plug": {}}
+        for name in PREDICTORS:
+            pred = torch.cat(scores[name])
+            record["predictors"][name] = {
+                "top_overlap": round(top_overlap(pred, labels_all, t, n, 120), 4),
+                "spearman_median": round(float(spearman(pred, labels_all).median()), 4),
+                "score_l1": round(float((pred - labels_all).abs().mean()), 6),
+                "label_mean": round(float(labels_all.mean()), 6),
+            }
+        record["label_top_mass"] = round(float(top_per_frame_mass(labels_all, t, n, 120)), 4)
+        for variant in VARIANTS:
+            model = variant_model(variant, all_token, storms["storm-anchors"])
+            record["plug"][variant] = plug_errors(model, bank, samples, labels_all if needs_labels(variant)
+                                                  else None)
+        record["plug"]["all"] = plug_errors(all_token, bank, samples, None)
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
+    print(json.dumps(record, indent=1, sort_keys=True))
+
+
+def top_per_frame_mass(labels: Tensor, T: int, N: int, budget: int) -> float:
+    """Mean label mass of the per-frame top-K sets (0.2 for uniform labels at K = 20 of N = 100)."""
+    split = split_anchors(labels.reshape(-1, T, N), frame_budgets(budget, T))
+    kept = torch.gather(labels.reshape(-1, T, N), 2, split.anchor_index)[:, split.anchor_valid]
+    return float(kept.sum(1).mean() / labels.sum(1).mean())
+
+
+def plug_errors(model, bank, samples, labels: Tensor | None) -> dict:
+    """Open-loop l1 / ADE / FDE (metres) of a plugged-in variant on the held-out samples; batches and
+    generators as tokenbench.train.evaluate.open_loop_errors (so `random` matches its numbers)."""
+    from tokenbench.train.objective import step_generator
+
+    l1 = ade = fde = 0.0
+    for i, s in enumerate(range(0, len(samples), 32)):
+        idx = torch.arange(s, min(s + 32, len(samples)))
+        wp = model.forward_tokens(bank.window(samples.frame_index[idx]), samples.text_ids[idx],
+                                  samples.text_mask[idx], generator=step_generator(0, i),
+                                  pseudo_labels=None if labels is None else labels[idx])
+        err = wp - samples.target[idx]
+        dist = err.norm(dim=-1)
+        l1 += float(err.abs().mean(dim=(1, 2)).sum())
+        ade += float(dist.mean(dim=1).sum())
+        fde += float(dist[:, -1].sum())
+    k = len(samples)
+    return {"l1": round(l1 / k, 4), "ade": round(ade / k, 4), "fde": round(fde / k, 4)}
+
+
+def drive(args: argparse.Namespace) -> None:
+    from tokenbench.agent import ModelPolicy
+    from tokenbench.sim.evaluate import evaluate
+    from tokenbench.train.recipe import Recipe
+
+    torch.set_num_threads(1)
+    root, all_token, storms = load_models(args.profile, args.weights)
+    model = variant_model(args.variant, all_token, storms["storm-anchors"])
+    policy = ModelPolicy(model, seed=args.seed, name=f"probe:{args.variant}:plug")
+    if needs_labels(args.variant):
+        pseudo = Recipe.for_profile(model.profile).pseudo
+        policy.driver = LabelledDriver(model, all_token, pseudo.causal, pseudo.normalise)
+    config = {"variant": args.variant, "protocol": "plug", "profile": args.profile, "weights": str(root)}
+    routes = args.routes.split(",") if args.routes else None
+    name = f"drive-{args.variant}-{args.track}" + (f"-{'-'.join(routes)}" if routes else "")
+    args.out.mkdir(parents=True, exist_ok=True)
+    _, summary = evaluate(args.track, policy, seed=args.seed, runs=args.runs, route_ids=routes,
+                          results_path=args.out / f"{name}.json", agent_config=config)
+    ds = summary["ds"]
+    print(f"{args.variant} (plug) {args.track}: DS {ds['mean']:.1f} ± {ds['std']:.1f}  "
+          f"RC {summary['rc']['mean']:.1f}  IS {summary['is']['mean']:.2f}")
+
+
+def table(args: argparse.Namespace) -> None:
+    path = args.out / "openloop.json"
+    record = json.loads(path.read_text()) if path.exists() else {}
+    plug = record.get("plug", {})
+    print(f"{'variant (plug)':16s} {'open-loop l1 / ADE / FDE (m)':>30s}"
+          + "".join(f" {t + ' DS / RC / IS':>26s}" for t in TRACKS))
+    for variant in ("all", *VARIANTS):
+        ol = plug.get(variant)
+        cells = [f"{ol['l1']:.3f} / {ol['ade']:.3f} / {ol['fde']:.3f}" if ol else "-"]
+        for t in TRACKS:
+            f = args.out / f"drive-{variant}-{t}.json"
+            s = json.loads(f.read_text()).get("summary") if f.exists() else None
+            cells.append(f"{s['ds']['mean']:.1f} ± {s['ds']['std']:.1f} / {s['rc']['mean']:.1f} / "
+                         f"{s['is']['mean']:.2f}" if s else "-")
+        print(f"{variant:16s} {cells[0]:>30s}" + "".join(f" {c:>26s}" for c in cells[1:]))
+    for name, fit in record.get("predictors", {}).items():
+        print(f"{name} predictor vs labels: per-frame top-K overlap {fit['top_overlap']:.3f} (chance "
+              f"{record['chance_overlap']:.2f}), median Spearman {fit['spearman_median']:.3f}")
+    if "label_top_mass" in record:
+        print(f"label mass of the per-frame top-K sets: {record['label_top_mass']:.3f} (uniform 0.20)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    for name in ("openloop", "drive", "table"):
+        p = sub.add_parser(name)
+        p.add_argument("--out", type=Path, required=True)
+        p.add_argument("--profile", default="default")
+        p.add_argument("--weights", type=Path, default=None, help="weights directory (default: shipped)")
+    o = sub.choices["openloop"]
+    o.add_argument("--data", type=Path, default=None, help="data directory (default: the profile's)")
+    o.add_argument("--threads", type=int, default=2)
+    d = sub.choices["drive"]
+    d.add_argument("--variant", required=True, choices=VARIANTS)
+    d.add_argument("--track", required=True)
+    d.add_argument("--runs", type=int, default=3)
+    d.add_argument("--routes", default=None, help="comma-separated route ids (default: all)")
+    d.add_argument("--seed", type=int, default=0, help="seed offset of the first run")
+    args = ap.parse_args()
+    {"openloop": openloop, "drive": drive, "table": table}[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()
