@@ -26,11 +26,15 @@ benchmark row: no variant is registered.
     python scripts/probe_storm_selection.py drive --out OUT --variant V --track T --runs 3
     python scripts/probe_storm_selection.py table --out OUT
 
-`openloop` writes OUT/openloop.json: on the held-out expert samples, each variant's open-loop error
-(plugged in), and how well the shipped SToRM predictors (storm, storm-anchors @ 120, after stage 3)
-fit the labels: the share of each frame's top-K label set they keep (chance K/N = 0.2) and the median
-Spearman correlation of scores and labels. `drive` writes OUT/drive-<variant>-<track>.json (resumable,
-the record of `tokenbench drive --json`); `table` prints both. Finished files are never overwritten.
+`openloop` writes OUT/openloop.json: on the 400 held-out expert samples, each variant's open-loop error
+plugged in (and `random`'s, as tokenbench.train.evaluate draws it); how well the shipped SToRM
+predictors (storm, storm-anchors @ 120, after stage 3) fit the labels, on those samples and on the
+2,400 stage-3 samples they were fitted to: the share of each frame's top-K label set they keep (chance
+K/N = 0.2), the median Spearman correlation of scores and labels, the score loss's l1 beside a
+constant predictor's; and how much of the labels is one fixed map (the mean map's overlap with each
+sample's top-K, the mass per frame, the newest frame's mean map on the 10 x 10 grid).
+`drive` writes OUT/drive-<variant>-<track>.json (resumable, the record of `tokenbench drive --json`);
+`table` prints both (random's drives read from --random). Finished files are never overwritten.
 """
 
 from __future__ import annotations
@@ -112,8 +116,11 @@ def geometry_of(like: reducers.Reducer) -> dict:
                 text_dim=like.text_dim, key_dim=like.key_dim)
 
 
-def variant_model(variant: str, all_token, storm_anchors):
-    """The all-token model (its projector and head) with the variant's reducer in place of `all`."""
+def variant_model(variant: str, all_token, storm_anchors, own_heads: bool = False):
+    """The all-token model (its projector and head; copies of them with `own_heads`, to be adapted or
+    loaded) with the variant's reducer in place of `all`."""
+    import copy
+
     from tokenbench.model.mllm import DrivingMLLM
 
     if variant not in VARIANTS:
@@ -125,8 +132,11 @@ def variant_model(variant: str, all_token, storm_anchors):
         reducer = PredictorSelect(red)
     else:
         reducer = red
-    model = DrivingMLLM(all_token.profile, all_token.encoder, reducer, all_token.projector,
-                        all_token.llm, all_token.head, all_token.tokenizer)
+    projector, head = all_token.projector, all_token.head
+    if own_heads:
+        projector, head = copy.deepcopy(projector), copy.deepcopy(head)
+    model = DrivingMLLM(all_token.profile, all_token.encoder, reducer, projector, all_token.llm, head,
+                        all_token.tokenizer)
     model.llm_choice, model.llm_tag = all_token.llm_choice, all_token.llm_tag
     return model.eval()
 
@@ -200,6 +210,40 @@ def top_overlap(scores: Tensor, labels: Tensor, T: int, N: int, budget: int) -> 
     return shared / max(1, total)
 
 
+def predictor_scores(model, bank, samples) -> Tensor:
+    """A trained SToRM model's importance scores [S, T*N] on `samples` (its eq. 1 LayerNorm + predictor)."""
+    red, out = model.reducer, []
+    for s in range(0, len(samples), 32):
+        idx = torch.arange(s, min(s + 32, len(samples)))
+        out.append(red.predictor(red.input_norm(bank.window(samples.frame_index[idx]).tokens)).float())
+    return torch.cat(out)
+
+
+def fit_to_labels(scores: Tensor, labels: Tensor, T: int, N: int, budget: int) -> dict:
+    """How well scores [S, T*N] fit labels [S, T*N]: per-frame top-K overlap, median Spearman, the
+    score loss's l1 (beside that of a constant predictor at the labels' mean, 1 / (T*N) under sum1)."""
+    return {
+        "top_overlap": round(top_overlap(scores, labels, T, N, budget), 4),
+        "spearman_median": round(float(spearman(scores, labels).median()), 4),
+        "score_l1": round(float((scores - labels).abs().mean()), 6),
+        "score_l1_constant": round(float((labels.mean() - labels).abs().mean()), 6),
+    }
+
+
+def label_prior(labels: Tensor, T: int, N: int, budget: int) -> dict:
+    """How much of the labels [S, T*N] is one fixed map: the mean map's per-frame top-K overlap with each
+    sample's top-K and the median Spearman of each sample with it; the newest frame's mean map (grid)."""
+    prior = labels.mean(0, keepdim=True).expand_as(labels)
+    side = int(round(N ** 0.5))
+    newest = labels.mean(0).view(T, N)[-1] * T * N  # 1 = the uniform label
+    return {
+        "prior_top_overlap": round(top_overlap(prior, labels, T, N, budget), 4),
+        "prior_spearman_median": round(float(spearman(prior, labels).median()), 4),
+        "frame_mass": [round(float(m), 4) for m in labels.view(-1, T, N).sum(2).mean(0)],
+        "newest_frame_map": [[round(float(v), 2) for v in row] for row in newest.view(side, side)],
+    }
+
+
 @torch.inference_mode()
 def openloop(args: argparse.Namespace) -> None:
     from tokenbench.profiles import get_profile
@@ -213,40 +257,158 @@ def openloop(args: argparse.Namespace) -> None:
     prof = get_profile(args.profile)
     root, all_token, storms = load_models(args.profile, args.weights)
     trainer = Trainer(prof, root, args.data or default_data_dir(prof.name), None, "base", progress=True)
-    pseudo = trainer.recipe.pseudo
+    pseudo, t, n = trainer.recipe.pseudo, prof.frames, prof.tokens_per_frame
     with torch_threads(args.threads):
-        trainer.encoder()  # the frozen encoder whose features the cache holds (checked by its hash)
+        trainer.encoder()
+        trainer.all_token()  # the stage-3 samples' cached pseudo-labels are keyed by its hash
         bank, samples = trainer.bank("heldout"), trainer.samples("heldout")
-        labels, scores = [], {name: [] for name in PREDICTORS}
-        for s in range(0, len(samples), 32):
-            idx = torch.arange(s, min(s + 32, len(samples)))
-            window = bank.window(samples.frame_index[idx])
-            labels.append(pseudo_labels(all_token, window, samples.text_ids[idx], samples.text_mask[idx],
-                                        pseudo.causal, pseudo.normalise))
-            for name, model in storms.items():
-                red = model.reducer
-                scores[name].append(red.predictor(red.input_norm(window.tokens)).float())
-        labels_all = torch.cat(labels)
-        t, n = prof.frames, prof.tokens_per_frame
-        record: dict = {"samples": len(samples), "weights": str(root), "pseudo": pseudo.__dict__,
-                        "chance_overlap": frame_budgets(120, t)[0] / n, "predictors": {}, "plug": {}}
-        for name in PREDICTORS:
-            pred = torch.cat(scores[name])
+        labels = torch.cat([
+            pseudo_labels(all_token, bank.window(samples.frame_index[idx]), samples.text_ids[idx],
+                          samples.text_mask[idx], pseudo.causal, pseudo.normalise)
+            for idx in torch.arange(len(samples)).split(32)
+        ])
+        train_bank, train_samples = trainer.bank(trainer.adapt_split), trainer.adapt_samples()
+        train_labels = trainer.labels()  # what stage 3 fitted the predictors to (cached)
+        record: dict = {"samples": len(samples), "train_samples": len(train_samples), "weights": str(root),
+                        "pseudo": pseudo.__dict__, "chance_overlap": frame_budgets(120, t)[0] / n,
+                        "label_top_mass": round(top_per_frame_mass(labels, t, n, 120), 4),
+                        "labels": label_prior(labels, t, n, 120), "predictors": {}, "plug": {}}
+        for name, model in storms.items():
             record["predictors"][name] = {
-                "top_overlap": round(top_overlap(pred, labels_all, t, n, 120), 4),
-                "spearman_median": round(float(spearman(pred, labels_all).median()), 4),
-                "score_l1": round(float((pred - labels_all).abs().mean()), 6),
-                "label_mean": round(float(labels_all.mean()), 6),
+                "heldout": fit_to_labels(predictor_scores(model, bank, samples), labels, t, n, 120),
+                "train": fit_to_labels(predictor_scores(model, train_bank, train_samples), train_labels,
+                                       t, n, 120),
             }
-        record["label_top_mass"] = round(float(top_per_frame_mass(labels_all, t, n, 120)), 4)
         for variant in VARIANTS:
             model = variant_model(variant, all_token, storms["storm-anchors"])
-            record["plug"][variant] = plug_errors(model, bank, samples, labels_all if needs_labels(variant)
+            record["plug"][variant] = plug_errors(model, bank, samples, labels if needs_labels(variant)
                                                   else None)
+        from reducers.random_select import RandomSelect
+
+        random_model = variant_model("predictor-top", all_token, storms["storm-anchors"])
+        random_model.reducer = RandomSelect(120, **geometry_of(storms["storm-anchors"].reducer))
+        record["plug"]["random"] = plug_errors(random_model, bank, samples, None)
         record["plug"]["all"] = plug_errors(all_token, bank, samples, None)
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
     print(json.dumps(record, indent=1, sort_keys=True))
+
+
+ADAPTED = ("label-top", "label-bottom")  # the oracle selections, adapted with the stage-3 recipe
+
+
+def train(args: argparse.Namespace) -> None:
+    """Adapt projector + head to each oracle selection with the stage-3 recipe of every reducer (the
+    same samples, steps, seed; the cached pseudo-labels in ctx, as SToRM's stage 3 gets them)."""
+    from safetensors.torch import save_file
+
+    from tokenbench.atomic import atomic_path
+    from tokenbench.profiles import get_profile
+    from tokenbench.train.adapt import adapt_reducer
+    from tokenbench.train.checkpoints import prefixed
+    from tokenbench.train.pseudo_labels import pseudo_labels
+    from tokenbench.train.trainer import Trainer, torch_threads
+    from tokenbench.train.weights_dirs import default_data_dir
+
+    prof = get_profile(args.profile)
+    root, all_token, storms = load_models(args.profile, args.weights)
+    trainer = Trainer(prof, root, args.data or default_data_dir(prof.name), None, "base", progress=True)
+    recipe = trainer.recipe.replicated_fit()
+    args.out.mkdir(parents=True, exist_ok=True)
+    record_path = args.out / "train.json"
+    record = json.loads(record_path.read_text()) if record_path.exists() else {}
+    with torch_threads(args.threads):
+        trainer.encoder()
+        trainer.all_token()
+        bank, samples, labels = trainer.bank(trainer.adapt_split), trainer.adapt_samples(), trainer.labels()
+        held_bank, held = trainer.bank("heldout"), trainer.samples("heldout")
+        pseudo = trainer.recipe.pseudo
+        with torch.inference_mode():
+            held_labels = torch.cat([
+                pseudo_labels(all_token, held_bank.window(held.frame_index[idx]), held.text_ids[idx],
+                              held.text_mask[idx], pseudo.causal, pseudo.normalise)
+                for idx in torch.arange(len(held)).split(32)
+            ])
+        for variant in ADAPTED:
+            path = args.out / f"{variant}.safetensors"
+            if path.exists() and variant in record:
+                print(f"{variant}: adapted ({path})")
+                continue
+            model = variant_model(variant, all_token, storms["storm-anchors"], own_heads=True)
+            fit = adapt_reducer(model, bank, samples, recipe, labels, progress=True)
+            tensors = {**prefixed(model.projector, "projector"), **prefixed(model.head, "head")}
+            with atomic_path(path) as tmp:
+                save_file({k: v.contiguous() for k, v in tensors.items()}, tmp,
+                          metadata={"variant": variant, "weights": str(root)})
+            with torch.inference_mode():
+                errors = plug_errors(model, held_bank, held, held_labels)
+            record[variant] = {"fit": fit.to_dict(), "samples": len(samples), "open_loop": errors}
+            atomic_write_text(record_path, json.dumps(record, indent=1, sort_keys=True) + "\n")
+            print(f"{variant}: adapted in {fit.seconds:.0f} s")
+
+
+# Predictor-only fits of a fresh storm-anchors predictor to the cached stage-3 labels: (label scale,
+# steps). "mean1" multiplies the labels by T*N (mean 1) and divides lambda by T*N, the same loss as a
+# function of s / (T*N): the same objective and selection, only the scores' parametrisation differs.
+PREDICTOR_FITS = {"recipe": ("sum1", 150), "mean1": ("mean1", 150), "recipe-x4": ("sum1", 600)}
+
+
+def fit_predictors(args: argparse.Namespace) -> None:
+    """The predictor alone (eq. 1 LayerNorm + mixer; no waypoint loss, no projector) fitted to the stage-3
+    samples' labels with stage 3's optimiser, batches and seed; its fit on the held-out samples."""
+    import dataclasses
+
+    from tokenbench.model.build import build_reducer
+    from tokenbench.profiles import get_profile
+    from tokenbench.train.loop import fit
+    from tokenbench.train.pseudo_labels import pseudo_labels
+    from tokenbench.train.trainer import Trainer, torch_threads
+    from tokenbench.train.weights_dirs import default_data_dir
+
+    path = args.out / "predictor-fits.json"
+    if path.exists():
+        raise SystemExit(f"{path} exists: finished results are not overwritten")
+    prof = get_profile(args.profile)
+    root, all_token, _ = load_models(args.profile, args.weights)
+    trainer = Trainer(prof, root, args.data or default_data_dir(prof.name), None, "base", progress=True)
+    recipe, t, n = trainer.recipe.replicated_fit(), prof.frames, prof.tokens_per_frame
+    record: dict = {}
+    with torch_threads(args.threads):
+        trainer.encoder()
+        trainer.all_token()
+        bank, samples, labels = trainer.bank(trainer.adapt_split), trainer.adapt_samples(), trainer.labels()
+        held_bank, held = trainer.bank("heldout"), trainer.samples("heldout")
+        with torch.inference_mode():
+            held_labels = torch.cat([
+                pseudo_labels(all_token, held_bank.window(held.frame_index[idx]), held.text_ids[idx],
+                              held.text_mask[idx], recipe.pseudo.causal, recipe.pseudo.normalise)
+                for idx in torch.arange(len(held)).split(32)
+            ])
+        for name, (scale, steps) in PREDICTOR_FITS.items():
+            factor = float(t * n) if scale == "mean1" else 1.0
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(recipe.seed)  # stage 3's initialisation (trainer.with_reducer)
+                red = build_reducer(prof, "storm-anchors", 120, all_token.hidden)
+            weight = red.score_weight / factor
+
+            def loss_fn(idx: Tensor, step: int, red=red, factor=factor, weight=weight) -> Tensor:
+                z = red.input_norm(bank.window(samples.frame_index[idx]).tokens)
+                return weight * (red.predictor(z).float() - labels[idx] * factor).abs().mean()
+
+            red.train()
+            report = fit(list(red.parameters()), loss_fn, len(samples), dataclasses.replace(recipe.adapt,
+                         steps=steps), recipe.seed, f"predictor fit {name}", True)
+            red.eval()
+            with torch.inference_mode():
+                fake = type("M", (), {"reducer": red})
+                held_scores = predictor_scores(fake, held_bank, held) / factor
+                train_scores = predictor_scores(fake, bank, samples) / factor
+            record[name] = {"label_scale": scale, "steps": steps, "fit": report.to_dict(),
+                            "heldout": fit_to_labels(held_scores, held_labels, t, n, 120),
+                            "train": fit_to_labels(train_scores, labels, t, n, 120)}
+            print(name, json.dumps(record[name]))
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
 
 
 def top_per_frame_mass(labels: Tensor, T: int, N: int, budget: int) -> float:
@@ -282,21 +444,42 @@ def drive(args: argparse.Namespace) -> None:
     from tokenbench.train.recipe import Recipe
 
     torch.set_num_threads(1)
+    finetune = args.protocol == "finetune"
+    path = args.out / f"{args.variant}.safetensors"
+    if finetune and (args.variant not in ADAPTED or not path.exists()):
+        raise SystemExit(f"{path} is missing: `train --out {args.out}` adapts {', '.join(ADAPTED)}")
     root, all_token, storms = load_models(args.profile, args.weights)
-    model = variant_model(args.variant, all_token, storms["storm-anchors"])
-    policy = ModelPolicy(model, seed=args.seed, name=f"probe:{args.variant}:plug")
+    model = variant_model(args.variant, all_token, storms["storm-anchors"], own_heads=finetune)
+    if finetune:
+        from safetensors.torch import load_file
+
+        from tokenbench.train.checkpoints import load_prefixed
+
+        tensors = load_file(str(path))
+        load_prefixed(model.projector, tensors, "projector", path)
+        load_prefixed(model.head, tensors, "head", path)
+    policy = ModelPolicy(model.eval(), seed=args.seed, name=f"probe:{args.variant}:{args.protocol}")
     if needs_labels(args.variant):
         pseudo = Recipe.for_profile(model.profile).pseudo
         policy.driver = LabelledDriver(model, all_token, pseudo.causal, pseudo.normalise)
-    config = {"variant": args.variant, "protocol": "plug", "profile": args.profile, "weights": str(root)}
+    config = {"variant": args.variant, "protocol": args.protocol, "profile": args.profile,
+              "weights": str(root)}
     routes = args.routes.split(",") if args.routes else None
-    name = f"drive-{args.variant}-{args.track}" + (f"-{'-'.join(routes)}" if routes else "")
+    prefix = "drive-" if not finetune else "drive-finetune-"  # plug drives keep the shorter name
+    name = f"{prefix}{args.variant}-{args.track}" + (f"-{'-'.join(routes)}" if routes else "")
     args.out.mkdir(parents=True, exist_ok=True)
     _, summary = evaluate(args.track, policy, seed=args.seed, runs=args.runs, route_ids=routes,
                           results_path=args.out / f"{name}.json", agent_config=config)
     ds = summary["ds"]
-    print(f"{args.variant} (plug) {args.track}: DS {ds['mean']:.1f} ± {ds['std']:.1f}  "
+    print(f"{args.variant} ({args.protocol}) {args.track}: DS {ds['mean']:.1f} ± {ds['std']:.1f}  "
           f"RC {summary['rc']['mean']:.1f}  IS {summary['is']['mean']:.2f}")
+
+
+def drive_summary(args: argparse.Namespace, variant: str, track: str) -> dict | None:
+    """A finished drive's summary: this probe's, or `random` plugged in from the cell-coverage ablation."""
+    f = (args.random / f"drive-plug-independent-{track}.json" if variant == "random"
+         else args.out / f"drive-{variant}-{track}.json")
+    return json.loads(f.read_text()).get("summary") if f.exists() else None
 
 
 def table(args: argparse.Namespace) -> None:
@@ -305,26 +488,42 @@ def table(args: argparse.Namespace) -> None:
     plug = record.get("plug", {})
     print(f"{'variant (plug)':16s} {'open-loop l1 / ADE / FDE (m)':>30s}"
           + "".join(f" {t + ' DS / RC / IS':>26s}" for t in TRACKS))
-    for variant in ("all", *VARIANTS):
+    for variant in ("all", "random", *VARIANTS):
         ol = plug.get(variant)
         cells = [f"{ol['l1']:.3f} / {ol['ade']:.3f} / {ol['fde']:.3f}" if ol else "-"]
         for t in TRACKS:
-            f = args.out / f"drive-{variant}-{t}.json"
-            s = json.loads(f.read_text()).get("summary") if f.exists() else None
+            s = drive_summary(args, variant, t)
             cells.append(f"{s['ds']['mean']:.1f} ± {s['ds']['std']:.1f} / {s['rc']['mean']:.1f} / "
                          f"{s['is']['mean']:.2f}" if s else "-")
         print(f"{variant:16s} {cells[0]:>30s}" + "".join(f" {c:>26s}" for c in cells[1:]))
-    for name, fit in record.get("predictors", {}).items():
-        print(f"{name} predictor vs labels: per-frame top-K overlap {fit['top_overlap']:.3f} (chance "
-              f"{record['chance_overlap']:.2f}), median Spearman {fit['spearman_median']:.3f}")
+    adapted_path = args.out / "train.json"
+    adapted = json.loads(adapted_path.read_text()) if adapted_path.exists() else {}
+    for variant in ADAPTED:
+        ol = adapted.get(variant, {}).get("open_loop")
+        cells = [f"{ol['l1']:.3f} / {ol['ade']:.3f} / {ol['fde']:.3f}" if ol else "-"]
+        for t in TRACKS:
+            f = args.out / f"drive-finetune-{variant}-{t}.json"
+            s = json.loads(f.read_text()).get("summary") if f.exists() else None
+            cells.append(f"{s['ds']['mean']:.1f} ± {s['ds']['std']:.1f} / {s['rc']['mean']:.1f} / "
+                         f"{s['is']['mean']:.2f}" if s else "-")
+        print(f"{variant + ' (ft)':16s} {cells[0]:>30s}" + "".join(f" {c:>26s}" for c in cells[1:]))
+    for name, fits in record.get("predictors", {}).items():
+        for split, fit in fits.items():
+            print(f"{name} predictor vs labels ({split}): per-frame top-K overlap {fit['top_overlap']:.3f} "
+                  f"(chance {record['chance_overlap']:.2f}), median Spearman {fit['spearman_median']:.3f}, "
+                  f"score l1 {fit['score_l1']:.5f} (constant predictor {fit['score_l1_constant']:.5f})")
     if "label_top_mass" in record:
-        print(f"label mass of the per-frame top-K sets: {record['label_top_mass']:.3f} (uniform 0.20)")
+        lab = record["labels"]
+        print(f"label mass of the per-frame top-K sets: {record['label_top_mass']:.3f} (uniform 0.20); "
+              f"the mean label map keeps {lab['prior_top_overlap']:.3f} of a sample's top-K (median "
+              f"Spearman {lab['prior_spearman_median']:.3f}); mass per frame, oldest first: "
+              f"{lab['frame_mass']}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("openloop", "drive", "table"):
+    for name in ("openloop", "train", "fit", "drive", "table"):
         p = sub.add_parser(name)
         p.add_argument("--out", type=Path, required=True)
         p.add_argument("--profile", default="default")
@@ -332,14 +531,23 @@ def main() -> None:
     o = sub.choices["openloop"]
     o.add_argument("--data", type=Path, default=None, help="data directory (default: the profile's)")
     o.add_argument("--threads", type=int, default=2)
+    for name in ("train", "fit"):
+        t = sub.choices[name]
+        t.add_argument("--data", type=Path, default=None, help="data directory (default: the profile's)")
+        t.add_argument("--threads", type=int, default=2)
+    sub.choices["table"].add_argument("--random", type=Path, default=Path("reports/ablate-cell-coverage"),
+                                      help="where random's plugged-in drives are")
     d = sub.choices["drive"]
     d.add_argument("--variant", required=True, choices=VARIANTS)
     d.add_argument("--track", required=True)
     d.add_argument("--runs", type=int, default=3)
     d.add_argument("--routes", default=None, help="comma-separated route ids (default: all)")
     d.add_argument("--seed", type=int, default=0, help="seed offset of the first run")
+    d.add_argument("--protocol", default="plug", choices=("plug", "finetune"),
+                   help="finetune: the projector + head `train` adapted (label-top, label-bottom)")
     args = ap.parse_args()
-    {"openloop": openloop, "drive": drive, "table": table}[args.cmd](args)
+    commands = {"openloop": openloop, "train": train, "fit": fit_predictors, "drive": drive, "table": table}
+    commands[args.cmd](args)
 
 
 if __name__ == "__main__":

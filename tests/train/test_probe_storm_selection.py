@@ -104,3 +104,37 @@ def test_labelled_driver_selects_by_this_steps_labels(probe, smoke_models):
     assert not np.allclose(outputs["top"][-1], outputs["bottom"][-1])  # the labels decide the tokens
     budgets = frame_budgets(storm_anchors.reducer.budget, all_token.frames)
     assert sum(budgets) == storm_anchors.reducer.budget
+
+
+def test_fit_to_labels_and_label_prior(probe):
+    g = torch.Generator().manual_seed(4)
+    fixed = torch.rand(1, 600, generator=g)
+    labels = fixed + 0.01 * torch.rand(8, 600, generator=g)
+    labels = labels / labels.sum(1, keepdim=True)
+    perfect = probe.fit_to_labels(labels, labels, 6, 100, 120)
+    assert perfect["top_overlap"] == 1.0 and perfect["score_l1"] == 0.0
+    assert perfect["spearman_median"] == pytest.approx(1.0)
+    assert perfect["score_l1_constant"] > 0
+    prior = probe.label_prior(labels, 6, 100, 120)  # nearly one fixed map
+    assert prior["prior_top_overlap"] > 0.8 and prior["prior_spearman_median"] > 0.9
+    assert sum(prior["frame_mass"]) == pytest.approx(1.0, abs=1e-3)
+    assert len(prior["newest_frame_map"]) == 10 and len(prior["newest_frame_map"][0]) == 10
+
+
+def test_variant_models_with_own_heads_copy_them(probe, smoke_models):
+    all_token, storm_anchors = smoke_models
+    model = probe.variant_model("label-top", all_token, storm_anchors, own_heads=True)
+    assert model.projector is not all_token.projector and model.head is not all_token.head
+    assert torch.equal(model.head.net[0].weight, all_token.head.net[0].weight)
+    assert model.llm is all_token.llm
+
+
+def test_finetune_drive_needs_the_adapted_heads(probe, tmp_path, monkeypatch):
+    monkeypatch.setattr("sys.argv", ["probe", "drive", "--out", str(tmp_path), "--variant", "label-top",
+                                     "--track", "tiny", "--protocol", "finetune"])
+    with pytest.raises(SystemExit, match="train --out"):
+        probe.main()
+    monkeypatch.setattr("sys.argv", ["probe", "drive", "--out", str(tmp_path), "--variant",
+                                     "predictor-top", "--track", "tiny", "--protocol", "finetune"])
+    with pytest.raises(SystemExit, match="adapts label-top, label-bottom"):
+        probe.main()
