@@ -24,6 +24,15 @@ Registered variants (paper Tables IV and V), each a `StormVariant` on the same c
     storm-transformer            Transformer   yes      hard
     storm-transformer-nowindow   Transformer   no       hard
 
+`score_scale` (default 1.0: eq. 8 literally, s = W5 U, as every shipped SToRM checkpoint was trained)
+multiplies the predictor's output, s = score_scale * W5 U: the same function class and the same top-K
+(a positive constant never changes a ranking), a different conditioning of the score fit. AdamW's
+steps are fixed in parameter units, so with s = W5 U the scores move by about the learning rate per
+step while sum-1 pseudo-labels over T*N tokens are about 1/(T*N) and differ between tokens by less; at
+the default profile's 150 stage-3 steps the predictor then fits its labels at chance (top-K overlap 0.26
+against chance 0.20), and with score_scale = 1/(T*N) (the labels in units of the uniform label) it fits
+them (0.51): reports/probe-storm-selection/. An optimisation choice where the paper is silent.
+
 Deviations and choices (see also the two part modules): parameters are sized for the construction geometry
 (frames, tokens_per_frame, dim), so any other runtime T, N or D is a ValueError; the output tokens live in
 the eq.-1 normalised space (the ACM is defined on Z~), not the raw encoder space; no biases in the
@@ -85,6 +94,7 @@ class SToRM(Reducer):
         head_dim: int = 64,
         temperature: float = 1.0,
         score_weight: float = 50.0,
+        score_scale: float = 1.0,
         transformer_head_dim: int = 64,
         transformer_ffn_ratio: int = 2,
         **geometry: Any,
@@ -93,8 +103,10 @@ class SToRM(Reducer):
         dim, frames, tokens_per_frame = self.dim, self.frames, self.tokens_per_frame
         if score_weight < 0:
             raise ValueError(f"score_weight (lambda) must be >= 0, got {score_weight}")
+        if not score_scale > 0:
+            raise ValueError(f"score_scale must be > 0, got {score_scale}")
         v = self.variant
-        self.score_weight = float(score_weight)
+        self.score_weight, self.score_scale = float(score_weight), float(score_scale)
         self.input_norm = nn.LayerNorm(dim)  # eq. 1
         self.predictor = ImportancePredictor(PredictorConfig(
             frames, tokens_per_frame, dim, kind=v.predictor, window=v.window, depth=depth, radius=radius,
@@ -124,6 +136,8 @@ class SToRM(Reducer):
         t, n = ctx.T, ctx.N
         z = self.input_norm(tokens)
         scores = self.predictor(z)
+        if self.score_scale != 1.0:
+            scores = scores * self.score_scale
         # a sort of NaN scores is silently arbitrary (each frame's first tokens): refuse it instead
         if not torch.isfinite(scores).all():
             raise ValueError(f"reducer {self.id!r}: the importance predictor's scores contain NaN or inf "

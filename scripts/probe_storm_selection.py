@@ -411,6 +411,67 @@ def fit_predictors(args: argparse.Namespace) -> None:
     atomic_write_text(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
 
 
+# SToRM refitted in stage 3 with the predictor's scores in units of the uniform label (score_scale =
+# 1 / (T*N), reducers/storm.py): the same recipe, samples, steps, seed and initial weights as the shipped
+# stage 3, only the scores' conditioning differs.
+SCALED = {"storm-scaled": "storm", "storm-anchors-scaled": "storm-anchors"}
+
+
+def refit(args: argparse.Namespace) -> None:
+    """Stage 3 of storm and storm-anchors @ 120 again with score_scale = 1 / (T*N): OUT/<name>.safetensors
+    (projector, head, reducer) and OUT/refit.json (open-loop errors, the predictor's fit to the labels)."""
+    from safetensors.torch import save_file
+
+    from tokenbench.atomic import atomic_path
+    from tokenbench.profiles import get_profile
+    from tokenbench.train.adapt import adapt_reducer
+    from tokenbench.train.checkpoints import prefixed
+    from tokenbench.train.evaluate import open_loop_errors
+    from tokenbench.train.pseudo_labels import pseudo_labels
+    from tokenbench.train.trainer import Trainer, torch_threads, with_reducer
+    from tokenbench.train.weights_dirs import default_data_dir
+
+    prof = get_profile(args.profile)
+    root, all_token, _ = load_models(args.profile, args.weights)
+    trainer = Trainer(prof, root, args.data or default_data_dir(prof.name), None, "base", progress=True)
+    recipe, t, n = trainer.recipe.replicated_fit(), prof.frames, prof.tokens_per_frame
+    args.out.mkdir(parents=True, exist_ok=True)
+    record_path = args.out / "refit.json"
+    record = json.loads(record_path.read_text()) if record_path.exists() else {}
+    with torch_threads(args.threads):
+        trainer.encoder()
+        trainer.all_token()
+        bank, samples, labels = trainer.bank(trainer.adapt_split), trainer.adapt_samples(), trainer.labels()
+        held_bank, held = trainer.bank("heldout"), trainer.samples("heldout")
+        with torch.inference_mode():
+            held_labels = torch.cat([
+                pseudo_labels(all_token, held_bank.window(held.frame_index[idx]), held.text_ids[idx],
+                              held.text_mask[idx], recipe.pseudo.causal, recipe.pseudo.normalise)
+                for idx in torch.arange(len(held)).split(32)
+            ])
+        for name, rid in SCALED.items():
+            path = args.out / f"{name}.safetensors"
+            if path.exists() and name in record:
+                print(f"{name}: refitted ({path})")
+                continue
+            model = with_reducer(trainer.base, rid, 120, recipe.seed)  # the shipped stage 3's init
+            model.reducer.score_scale = 1.0 / (t * n)
+            fit = adapt_reducer(model, bank, samples, recipe, labels, progress=True)
+            errors = open_loop_errors(model, held_bank, held, seed=recipe.seed)
+            with torch.inference_mode():
+                scores = predictor_scores(model, held_bank, held) * model.reducer.score_scale
+                predictor_fit = fit_to_labels(scores, held_labels, t, n, 120)
+            tensors = {**prefixed(model.projector, "projector"), **prefixed(model.head, "head"),
+                       **prefixed(model.reducer, "reducer")}
+            with atomic_path(path) as tmp:
+                save_file({k: v.contiguous() for k, v in tensors.items()}, tmp,
+                          metadata={"reducer": rid, "score_scale": repr(1.0 / (t * n)), "weights": str(root)})
+            record[name] = {"reducer": rid, "score_scale": 1.0 / (t * n), "fit": fit.to_dict(),
+                            "open_loop": errors, "predictor_heldout": predictor_fit}
+            atomic_write_text(record_path, json.dumps(record, indent=1, sort_keys=True) + "\n")
+            print(f"{name}: {json.dumps(record[name])}")
+
+
 def top_per_frame_mass(labels: Tensor, T: int, N: int, budget: int) -> float:
     """Mean label mass of the per-frame top-K sets (0.2 for uniform labels at K = 20 of N = 100)."""
     split = split_anchors(labels.reshape(-1, T, N), frame_budgets(budget, T))
@@ -446,8 +507,15 @@ def drive(args: argparse.Namespace) -> None:
     torch.set_num_threads(1)
     finetune = args.protocol == "finetune"
     path = args.out / f"{args.variant}.safetensors"
-    if finetune and (args.variant not in ADAPTED or not path.exists()):
+    if args.variant in SCALED and not finetune:
+        raise SystemExit(f"{args.variant} is a stage-3 refit: drive it with --protocol finetune")
+    if finetune and args.variant in SCALED and not path.exists():
+        raise SystemExit(f"{path} is missing: `refit --out {args.out}` trains {', '.join(SCALED)}")
+    if finetune and args.variant not in SCALED and (args.variant not in ADAPTED or not path.exists()):
         raise SystemExit(f"{path} is missing: `train --out {args.out}` adapts {', '.join(ADAPTED)}")
+    if args.variant in SCALED:
+        drive_refitted(args)
+        return
     root, all_token, storms = load_models(args.profile, args.weights)
     model = variant_model(args.variant, all_token, storms["storm-anchors"], own_heads=finetune)
     if finetune:
@@ -482,6 +550,41 @@ def drive_summary(args: argparse.Namespace, variant: str, track: str) -> dict | 
     return json.loads(f.read_text()).get("summary") if f.exists() else None
 
 
+def drive_refitted(args: argparse.Namespace) -> None:
+    """Drive a SCALED refit exactly as `tokenbench drive` drives the registered reducer it refits."""
+    from safetensors.torch import load_file
+
+    from tokenbench.agent import ModelPolicy
+    from tokenbench.sim.evaluate import evaluate
+    from tokenbench.train import weights_dir
+    from tokenbench.train.checkpoints import load_prefixed
+    from tokenbench.train.loading import load_mllm
+
+    root = args.weights or weights_dir(args.profile)
+    rid, path = SCALED[args.variant], args.out / f"{args.variant}.safetensors"
+    model = load_mllm(args.profile, rid, 120, weights=root)
+    tensors = load_file(str(path))
+    for part in ("projector", "head", "reducer"):
+        load_prefixed(getattr(model, part), tensors, part, path)
+    model.reducer.score_scale = float(load_file_metadata(path)["score_scale"])
+    policy = ModelPolicy(model.eval(), seed=args.seed, name=f"probe:{args.variant}:finetune")
+    config = {"variant": args.variant, "protocol": "finetune", "profile": args.profile, "weights": str(root)}
+    routes = args.routes.split(",") if args.routes else None
+    name = f"drive-finetune-{args.variant}-{args.track}" + (f"-{'-'.join(routes)}" if routes else "")
+    _, summary = evaluate(args.track, policy, seed=args.seed, runs=args.runs, route_ids=routes,
+                          results_path=args.out / f"{name}.json", agent_config=config)
+    ds = summary["ds"]
+    print(f"{args.variant} (finetune) {args.track}: DS {ds['mean']:.1f} ± {ds['std']:.1f}  "
+          f"RC {summary['rc']['mean']:.1f}  IS {summary['is']['mean']:.2f}")
+
+
+def load_file_metadata(path: Path) -> dict:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return f.metadata() or {}
+
+
 def table(args: argparse.Namespace) -> None:
     path = args.out / "openloop.json"
     record = json.loads(path.read_text()) if path.exists() else {}
@@ -498,8 +601,10 @@ def table(args: argparse.Namespace) -> None:
         print(f"{variant:16s} {cells[0]:>30s}" + "".join(f" {c:>26s}" for c in cells[1:]))
     adapted_path = args.out / "train.json"
     adapted = json.loads(adapted_path.read_text()) if adapted_path.exists() else {}
-    for variant in ADAPTED:
-        ol = adapted.get(variant, {}).get("open_loop")
+    refitted_path = args.out / "refit.json"
+    refitted = json.loads(refitted_path.read_text()) if refitted_path.exists() else {}
+    for variant in (*ADAPTED, *SCALED):
+        ol = {**adapted, **refitted}.get(variant, {}).get("open_loop")
         cells = [f"{ol['l1']:.3f} / {ol['ade']:.3f} / {ol['fde']:.3f}" if ol else "-"]
         for t in TRACKS:
             f = args.out / f"drive-finetune-{variant}-{t}.json"
@@ -523,7 +628,7 @@ def table(args: argparse.Namespace) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("openloop", "train", "fit", "drive", "table"):
+    for name in ("openloop", "train", "fit", "refit", "drive", "table"):
         p = sub.add_parser(name)
         p.add_argument("--out", type=Path, required=True)
         p.add_argument("--profile", default="default")
@@ -531,14 +636,14 @@ def main() -> None:
     o = sub.choices["openloop"]
     o.add_argument("--data", type=Path, default=None, help="data directory (default: the profile's)")
     o.add_argument("--threads", type=int, default=2)
-    for name in ("train", "fit"):
+    for name in ("train", "fit", "refit"):
         t = sub.choices[name]
         t.add_argument("--data", type=Path, default=None, help="data directory (default: the profile's)")
         t.add_argument("--threads", type=int, default=2)
     sub.choices["table"].add_argument("--random", type=Path, default=Path("reports/ablate-cell-coverage"),
                                       help="where random's plugged-in drives are")
     d = sub.choices["drive"]
-    d.add_argument("--variant", required=True, choices=VARIANTS)
+    d.add_argument("--variant", required=True, choices=(*VARIANTS, *SCALED))
     d.add_argument("--track", required=True)
     d.add_argument("--runs", type=int, default=3)
     d.add_argument("--routes", default=None, help="comma-separated route ids (default: all)")
@@ -546,7 +651,8 @@ def main() -> None:
     d.add_argument("--protocol", default="plug", choices=("plug", "finetune"),
                    help="finetune: the projector + head `train` adapted (label-top, label-bottom)")
     args = ap.parse_args()
-    commands = {"openloop": openloop, "train": train, "fit": fit_predictors, "drive": drive, "table": table}
+    commands = {"openloop": openloop, "train": train, "fit": fit_predictors, "refit": refit, "drive": drive,
+                "table": table}
     commands[args.cmd](args)
 
 

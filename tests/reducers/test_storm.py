@@ -253,3 +253,56 @@ def test_predictor_learns_only_from_the_score_loss(rid):
     assert r.input_norm.weight.grad.abs().sum() > 0  # ... and the predictor
     if r.acm is not None:
         assert all(p.grad is None or p.grad.abs().sum() == 0 for p in r.acm.parameters())
+
+
+# ------------------------------------------------------------------------------------------ score_scale
+@pytest.mark.parametrize("rid", ["storm", "storm-anchors"])
+def test_score_scale_scales_the_scores_and_keeps_the_selection(rid):
+    x = torch.randn(2, 27, 16)
+    plain, scaled = make(rid), make(rid, score_scale=1 / 27)
+    assert torch.equal(torch.cat([p.flatten() for p in plain.parameters()]),
+                       torch.cat([p.flatten() for p in scaled.parameters()]))  # the same weights
+    ctx_p, ctx_s = Context(T=3, N=9), Context(T=3, N=9)
+    out_p, out_s = plain.reduce(x, ctx_p), scaled.reduce(x, ctx_s)
+    torch.testing.assert_close(ctx_s.scores, ctx_p.scores / 27)
+    assert torch.equal(ctx_s.source_index, ctx_p.source_index)
+    torch.testing.assert_close(out_s, out_p)
+    ctx = train_ctx(3, 9, labels=torch.rand(2, 27) * 1e-2)
+    scaled.reduce(x, ctx)  # the score loss compares the scaled scores with the labels
+    torch.testing.assert_close(ctx.aux_losses["score"].detach(),
+                               50.0 * (ctx.scores.detach() - ctx.pseudo_labels).abs().mean())
+    for bad in (0.0, -1.0):
+        with pytest.raises(ValueError, match="score_scale"):
+            make(rid, score_scale=bad)
+
+
+def fit_scores(score_scale: float, steps: int = 40) -> tuple[float, float]:
+    """AdamW at stage 3's lr on the score loss alone, sum-1 labels (a fixed map plus noise) over T*N =
+    600 tokens: (l1 of the fitted scores, l1 of the constant 1/(T*N))."""
+    T, N, D = 6, 100, 16
+    g = torch.Generator().manual_seed(5)
+    fixed = torch.rand(1, T * N, generator=g)
+    x = torch.randn(8, T * N, D, generator=g)
+    labels = fixed + 0.3 * torch.rand(8, T * N, generator=g)
+    labels = labels / labels.sum(1, keepdim=True)
+    r = make("storm-anchors", T=T, N=N, D=D, budget=120, depth=1, score_scale=score_scale)
+    opt = torch.optim.AdamW(r.parameters(), lr=1e-3, weight_decay=0.01)
+    for _ in range(steps):
+        ctx = train_ctx(T, N, B=8, labels=labels)
+        r.reduce(x, ctx)
+        opt.zero_grad()
+        ctx.aux_losses["score"].backward()
+        opt.step()
+    with torch.no_grad():
+        ctx = Context(T=T, N=N)
+        r.reduce(x, ctx)
+    return float((ctx.scores - labels).abs().mean()), float((labels - 1 / (T * N)).abs().mean())
+
+
+def test_score_scale_of_the_uniform_label_lets_adamw_fit_sum1_labels():
+    # why the option exists (reducers/storm.py): with s = W5 U the scores stay far from labels of
+    # about 1/(T*N), worse than a constant; in units of the uniform label the same steps fit them
+    plain, constant = fit_scores(1.0)
+    scaled, _ = fit_scores(1 / 600)
+    assert plain > constant
+    assert scaled < constant < plain
