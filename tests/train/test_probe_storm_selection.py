@@ -138,3 +138,14 @@ def test_finetune_drive_needs_the_adapted_heads(probe, tmp_path, monkeypatch):
                                      "predictor-top", "--track", "tiny", "--protocol", "finetune"])
     with pytest.raises(SystemExit, match="adapts label-top, label-bottom"):
         probe.main()
+
+
+def test_refitted_variants_drive_only_finetuned_and_need_their_refit(probe, tmp_path, monkeypatch):
+    base = ["probe", "drive", "--out", str(tmp_path), "--variant", "storm-scaled", "--track", "tiny"]
+    monkeypatch.setattr("sys.argv", base)
+    with pytest.raises(SystemExit, match="--protocol finetune"):
+        probe.main()
+    monkeypatch.setattr("sys.argv", [*base, "--protocol", "finetune"])
+    with pytest.raises(SystemExit, match="refit --out"):
+        probe.main()
+    assert set(probe.SCALED.values()) == {"storm", "storm-anchors"}
