@@ -413,13 +413,20 @@ def fit_predictors(args: argparse.Namespace) -> None:
 
 # SToRM refitted in stage 3 with the predictor's scores in units of the uniform label (score_scale =
 # 1 / (T*N), reducers/storm.py): the same recipe, samples, steps, seed and initial weights as the shipped
-# stage 3, only the scores' conditioning differs.
-SCALED = {"storm-scaled": "storm", "storm-anchors-scaled": "storm-anchors"}
+# stage 3, only the scores' conditioning differs. "storm-refit" is the control: score_scale 1 (as shipped)
+# on the same data folder, so that the data a refit draws (collected again by the shipped float16 models)
+# is not mistaken for the scale's effect.
+SCALED = {"storm-scaled": "storm", "storm-anchors-scaled": "storm-anchors", "storm-refit": "storm"}
+
+
+def refit_scale(name: str, t: int, n: int) -> float:
+    return 1.0 if name == "storm-refit" else 1.0 / (t * n)
 
 
 def refit(args: argparse.Namespace) -> None:
-    """Stage 3 of storm and storm-anchors @ 120 again with score_scale = 1 / (T*N): OUT/<name>.safetensors
-    (projector, head, reducer) and OUT/refit.json (open-loop errors, the predictor's fit to the labels)."""
+    """Stage 3 of storm and storm-anchors @ 120 again with score_scale = 1 / (T*N), and of storm with 1 (the
+    control): OUT/<name>.safetensors (projector, head, reducer) and OUT/refit.json (open-loop errors, the
+    predictor's fit to the labels)."""
     from safetensors.torch import save_file
 
     from tokenbench.atomic import atomic_path
@@ -455,7 +462,7 @@ def refit(args: argparse.Namespace) -> None:
                 print(f"{name}: refitted ({path})")
                 continue
             model = with_reducer(trainer.base, rid, 120, recipe.seed)  # the shipped stage 3's init
-            model.reducer.score_scale = 1.0 / (t * n)
+            model.reducer.score_scale = scale = refit_scale(name, t, n)
             fit = adapt_reducer(model, bank, samples, recipe, labels, progress=True)
             errors = open_loop_errors(model, held_bank, held, seed=recipe.seed)
             with torch.inference_mode():
@@ -465,8 +472,8 @@ def refit(args: argparse.Namespace) -> None:
                        **prefixed(model.reducer, "reducer")}
             with atomic_path(path) as tmp:
                 save_file({k: v.contiguous() for k, v in tensors.items()}, tmp,
-                          metadata={"reducer": rid, "score_scale": repr(1.0 / (t * n)), "weights": str(root)})
-            record[name] = {"reducer": rid, "score_scale": 1.0 / (t * n), "fit": fit.to_dict(),
+                          metadata={"reducer": rid, "score_scale": repr(scale), "weights": str(root)})
+            record[name] = {"reducer": rid, "score_scale": scale, "fit": fit.to_dict(),
                             "open_loop": errors, "predictor_heldout": predictor_fit}
             atomic_write_text(record_path, json.dumps(record, indent=1, sort_keys=True) + "\n")
             print(f"{name}: {json.dumps(record[name])}")

@@ -149,3 +149,5 @@ def test_refitted_variants_drive_only_finetuned_and_need_their_refit(probe, tmp_
     with pytest.raises(SystemExit, match="refit --out"):
         probe.main()
     assert set(probe.SCALED.values()) == {"storm", "storm-anchors"}
+    assert probe.refit_scale("storm-refit", 6, 100) == 1.0  # the control: scale as shipped
+    assert probe.refit_scale("storm-scaled", 6, 100) == 1 / 600
