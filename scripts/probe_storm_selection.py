@@ -366,13 +366,14 @@ def fit_predictors(args: argparse.Namespace) -> None:
     from tokenbench.train.weights_dirs import default_data_dir
 
     path = args.out / "predictor-fits.json"
-    if path.exists():
-        raise SystemExit(f"{path} exists: finished results are not overwritten")
+    record: dict = json.loads(path.read_text()) if path.exists() else {}
+    if all(name in record for name in PREDICTOR_FITS):
+        raise SystemExit(f"{path} holds every fit: finished results are not overwritten")
     prof = get_profile(args.profile)
     root, all_token, _ = load_models(args.profile, args.weights)
     trainer = Trainer(prof, root, args.data or default_data_dir(prof.name), None, "base", progress=True)
     recipe, t, n = trainer.recipe.replicated_fit(), prof.frames, prof.tokens_per_frame
-    record: dict = {}
+    args.out.mkdir(parents=True, exist_ok=True)
     with torch_threads(args.threads):
         trainer.encoder()
         trainer.all_token()
@@ -385,6 +386,8 @@ def fit_predictors(args: argparse.Namespace) -> None:
                 for idx in torch.arange(len(held)).split(32)
             ])
         for name, (scale, steps) in PREDICTOR_FITS.items():
+            if name in record:  # resumable: a finished fit is kept
+                continue
             factor = float(t * n) if scale == "mean1" else 1.0
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(recipe.seed)  # stage 3's initialisation (trainer.with_reducer)
@@ -406,9 +409,8 @@ def fit_predictors(args: argparse.Namespace) -> None:
             record[name] = {"label_scale": scale, "steps": steps, "fit": report.to_dict(),
                             "heldout": fit_to_labels(held_scores, held_labels, t, n, 120),
                             "train": fit_to_labels(train_scores, labels, t, n, 120)}
+            atomic_write_text(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
             print(name, json.dumps(record[name]))
-    args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
 
 
 # SToRM refitted in stage 3 with the predictor's scores in units of the uniform label (score_scale =
