@@ -151,3 +151,13 @@ def test_refitted_variants_drive_only_finetuned_and_need_their_refit(probe, tmp_
     assert set(probe.SCALED.values()) == {"storm", "storm-anchors"}
     assert probe.refit_scale("storm-refit", 6, 100) == 1.0  # the control: scale as shipped
     assert probe.refit_scale("storm-scaled", 6, 100) == 1 / 600
+
+
+def test_predictor_fits_resume_and_never_overwrite(probe, tmp_path, monkeypatch):
+    import json
+
+    (tmp_path / "predictor-fits.json").write_text(json.dumps({name: {} for name in probe.PREDICTOR_FITS}))
+    monkeypatch.setattr("sys.argv", ["probe", "fit", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="holds every fit"):
+        probe.main()
+    assert probe.PREDICTOR_FITS["mean1"] == ("mean1", 150)  # the conditioned fit: 150 steps, as stage 3
