@@ -210,6 +210,18 @@ def top_overlap(scores: Tensor, labels: Tensor, T: int, N: int, budget: int) -> 
     return shared / max(1, total)
 
 
+@torch.inference_mode()
+def labels_of(all_token, bank, samples, pseudo) -> Tensor:
+    """The pseudo-labels [S, T*N] of `samples` (an all-token pass each, as the trainer computes them)."""
+    from tokenbench.train.pseudo_labels import pseudo_labels
+
+    return torch.cat([
+        pseudo_labels(all_token, bank.window(samples.frame_index[idx]), samples.text_ids[idx],
+                      samples.text_mask[idx], pseudo.causal, pseudo.normalise)
+        for idx in torch.arange(len(samples)).split(32)
+    ])
+
+
 def predictor_scores(model, bank, samples) -> Tensor:
     """A trained SToRM model's importance scores [S, T*N] on `samples` (its eq. 1 LayerNorm + predictor)."""
     red, out = model.reducer, []
@@ -247,7 +259,6 @@ def label_prior(labels: Tensor, T: int, N: int, budget: int) -> dict:
 @torch.inference_mode()
 def openloop(args: argparse.Namespace) -> None:
     from tokenbench.profiles import get_profile
-    from tokenbench.train.pseudo_labels import pseudo_labels
     from tokenbench.train.trainer import Trainer, torch_threads
     from tokenbench.train.weights_dirs import default_data_dir
 
@@ -262,11 +273,7 @@ def openloop(args: argparse.Namespace) -> None:
         trainer.encoder()
         trainer.all_token()  # the stage-3 samples' cached pseudo-labels are keyed by its hash
         bank, samples = trainer.bank("heldout"), trainer.samples("heldout")
-        labels = torch.cat([
-            pseudo_labels(all_token, bank.window(samples.frame_index[idx]), samples.text_ids[idx],
-                          samples.text_mask[idx], pseudo.causal, pseudo.normalise)
-            for idx in torch.arange(len(samples)).split(32)
-        ])
+        labels = labels_of(all_token, bank, samples, pseudo)
         train_bank, train_samples = trainer.bank(trainer.adapt_split), trainer.adapt_samples()
         train_labels = trainer.labels()  # what stage 3 fitted the predictors to (cached)
         record: dict = {"samples": len(samples), "train_samples": len(train_samples), "weights": str(root),
@@ -306,7 +313,6 @@ def train(args: argparse.Namespace) -> None:
     from tokenbench.profiles import get_profile
     from tokenbench.train.adapt import adapt_reducer
     from tokenbench.train.checkpoints import prefixed
-    from tokenbench.train.pseudo_labels import pseudo_labels
     from tokenbench.train.trainer import Trainer, torch_threads
     from tokenbench.train.weights_dirs import default_data_dir
 
@@ -323,12 +329,7 @@ def train(args: argparse.Namespace) -> None:
         bank, samples, labels = trainer.bank(trainer.adapt_split), trainer.adapt_samples(), trainer.labels()
         held_bank, held = trainer.bank("heldout"), trainer.samples("heldout")
         pseudo = trainer.recipe.pseudo
-        with torch.inference_mode():
-            held_labels = torch.cat([
-                pseudo_labels(all_token, held_bank.window(held.frame_index[idx]), held.text_ids[idx],
-                              held.text_mask[idx], pseudo.causal, pseudo.normalise)
-                for idx in torch.arange(len(held)).split(32)
-            ])
+        held_labels = labels_of(all_token, held_bank, held, pseudo)
         for variant in ADAPTED:
             path = args.out / f"{variant}.safetensors"
             if path.exists() and variant in record:
@@ -361,7 +362,6 @@ def fit_predictors(args: argparse.Namespace) -> None:
     from tokenbench.model.build import build_reducer
     from tokenbench.profiles import get_profile
     from tokenbench.train.loop import fit
-    from tokenbench.train.pseudo_labels import pseudo_labels
     from tokenbench.train.trainer import Trainer, torch_threads
     from tokenbench.train.weights_dirs import default_data_dir
 
@@ -379,12 +379,7 @@ def fit_predictors(args: argparse.Namespace) -> None:
         trainer.all_token()
         bank, samples, labels = trainer.bank(trainer.adapt_split), trainer.adapt_samples(), trainer.labels()
         held_bank, held = trainer.bank("heldout"), trainer.samples("heldout")
-        with torch.inference_mode():
-            held_labels = torch.cat([
-                pseudo_labels(all_token, held_bank.window(held.frame_index[idx]), held.text_ids[idx],
-                              held.text_mask[idx], recipe.pseudo.causal, recipe.pseudo.normalise)
-                for idx in torch.arange(len(held)).split(32)
-            ])
+        held_labels = labels_of(all_token, held_bank, held, recipe.pseudo)
         for name, (scale, steps) in PREDICTOR_FITS.items():
             if name in record:  # resumable: a finished fit is kept
                 continue
@@ -436,7 +431,6 @@ def refit(args: argparse.Namespace) -> None:
     from tokenbench.train.adapt import adapt_reducer
     from tokenbench.train.checkpoints import prefixed
     from tokenbench.train.evaluate import open_loop_errors
-    from tokenbench.train.pseudo_labels import pseudo_labels
     from tokenbench.train.trainer import Trainer, torch_threads, with_reducer
     from tokenbench.train.weights_dirs import default_data_dir
 
@@ -452,12 +446,7 @@ def refit(args: argparse.Namespace) -> None:
         trainer.all_token()
         bank, samples, labels = trainer.bank(trainer.adapt_split), trainer.adapt_samples(), trainer.labels()
         held_bank, held = trainer.bank("heldout"), trainer.samples("heldout")
-        with torch.inference_mode():
-            held_labels = torch.cat([
-                pseudo_labels(all_token, held_bank.window(held.frame_index[idx]), held.text_ids[idx],
-                              held.text_mask[idx], recipe.pseudo.causal, recipe.pseudo.normalise)
-                for idx in torch.arange(len(held)).split(32)
-            ])
+        held_labels = labels_of(all_token, held_bank, held, recipe.pseudo)
         for name, rid in SCALED.items():
             path = args.out / f"{name}.safetensors"
             if path.exists() and name in record:
