@@ -43,6 +43,7 @@ import argparse
 import json
 import os
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -222,9 +223,9 @@ def labels_of(all_token, bank, samples, pseudo) -> Tensor:
     ])
 
 
-def predictor_scores(model, bank, samples) -> Tensor:
-    """A trained SToRM model's importance scores [S, T*N] on `samples` (its eq. 1 LayerNorm + predictor)."""
-    red, out = model.reducer, []
+def predictor_scores(red: SToRM, bank, samples) -> Tensor:
+    """A SToRM reducer's unscaled scores W5 U [S, T*N] on `samples` (eq. 1 LayerNorm + predictor)."""
+    out = []
     for s in range(0, len(samples), 32):
         idx = torch.arange(s, min(s + 32, len(samples)))
         out.append(red.predictor(red.input_norm(bank.window(samples.frame_index[idx]).tokens)).float())
@@ -256,35 +257,65 @@ def label_prior(labels: Tensor, T: int, N: int, budget: int) -> dict:
     }
 
 
+class Stage3Data(NamedTuple):
+    """What the stage-3 commands share: the shipped models, a trainer on DATA, its stage-3 samples with
+    their cached pseudo-labels, and the held-out samples with theirs."""
+
+    profile: Any
+    root: Path
+    all_token: Any
+    storms: dict
+    trainer: Any
+    recipe: Any
+    bank: Any
+    samples: Any
+    labels: Tensor
+    held_bank: Any
+    held: Any
+    held_labels: Tensor
+
+
+def stage3_data(args: argparse.Namespace) -> Stage3Data:
+    """Load Stage3Data (inside `torch_threads`: the held-out labels take an all-token pass each)."""
+    from tokenbench.profiles import get_profile
+    from tokenbench.train.trainer import Trainer
+    from tokenbench.train.weights_dirs import default_data_dir
+
+    prof = get_profile(args.profile)
+    root, all_token, storms = load_models(args.profile, args.weights)
+    trainer = Trainer(prof, root, args.data or default_data_dir(prof.name), None, "base", progress=True)
+    recipe = trainer.recipe.replicated_fit()
+    trainer.encoder()
+    trainer.all_token()  # the stage-3 samples' cached pseudo-labels are keyed by its hash
+    held_bank, held = trainer.bank("heldout"), trainer.samples("heldout")
+    return Stage3Data(prof, root, all_token, storms, trainer, recipe, trainer.bank(trainer.adapt_split),
+                      trainer.adapt_samples(), trainer.labels(), held_bank, held,
+                      labels_of(all_token, held_bank, held, recipe.pseudo))
+
+
 @torch.inference_mode()
 def openloop(args: argparse.Namespace) -> None:
-    from tokenbench.profiles import get_profile
-    from tokenbench.train.trainer import Trainer, torch_threads
-    from tokenbench.train.weights_dirs import default_data_dir
+    from tokenbench.train.trainer import torch_threads
 
     path = args.out / "openloop.json"
     if path.exists():
         raise SystemExit(f"{path} exists: finished results are not overwritten")
-    prof = get_profile(args.profile)
-    root, all_token, storms = load_models(args.profile, args.weights)
-    trainer = Trainer(prof, root, args.data or default_data_dir(prof.name), None, "base", progress=True)
-    pseudo, t, n = trainer.recipe.pseudo, prof.frames, prof.tokens_per_frame
     with torch_threads(args.threads):
-        trainer.encoder()
-        trainer.all_token()  # the stage-3 samples' cached pseudo-labels are keyed by its hash
-        bank, samples = trainer.bank("heldout"), trainer.samples("heldout")
-        labels = labels_of(all_token, bank, samples, pseudo)
-        train_bank, train_samples = trainer.bank(trainer.adapt_split), trainer.adapt_samples()
-        train_labels = trainer.labels()  # what stage 3 fitted the predictors to (cached)
+        d = stage3_data(args)
+        root, all_token, storms, pseudo = d.root, d.all_token, d.storms, d.recipe.pseudo
+        t, n = d.profile.frames, d.profile.tokens_per_frame
+        bank, samples, labels = d.held_bank, d.held, d.held_labels
+        train_bank, train_samples, train_labels = d.bank, d.samples, d.labels  # what stage 3 fitted
         record: dict = {"samples": len(samples), "train_samples": len(train_samples), "weights": str(root),
                         "pseudo": pseudo.__dict__, "chance_overlap": frame_budgets(120, t)[0] / n,
                         "label_top_mass": round(top_per_frame_mass(labels, t, n, 120), 4),
                         "labels": label_prior(labels, t, n, 120), "predictors": {}, "plug": {}}
         for name, model in storms.items():
             record["predictors"][name] = {
-                "heldout": fit_to_labels(predictor_scores(model, bank, samples), labels, t, n, 120),
-                "train": fit_to_labels(predictor_scores(model, train_bank, train_samples), train_labels,
-                                       t, n, 120),
+                "heldout": fit_to_labels(predictor_scores(model.reducer, bank, samples), labels,
+                                         t, n, 120),
+                "train": fit_to_labels(predictor_scores(model.reducer, train_bank, train_samples),
+                                       train_labels, t, n, 120),
             }
         for variant in VARIANTS:
             model = variant_model(variant, all_token, storms["storm-anchors"])
@@ -310,26 +341,18 @@ def train(args: argparse.Namespace) -> None:
     from safetensors.torch import save_file
 
     from tokenbench.atomic import atomic_path
-    from tokenbench.profiles import get_profile
     from tokenbench.train.adapt import adapt_reducer
     from tokenbench.train.checkpoints import prefixed
-    from tokenbench.train.trainer import Trainer, torch_threads
-    from tokenbench.train.weights_dirs import default_data_dir
+    from tokenbench.train.trainer import torch_threads
 
-    prof = get_profile(args.profile)
-    root, all_token, storms = load_models(args.profile, args.weights)
-    trainer = Trainer(prof, root, args.data or default_data_dir(prof.name), None, "base", progress=True)
-    recipe = trainer.recipe.replicated_fit()
     args.out.mkdir(parents=True, exist_ok=True)
     record_path = args.out / "train.json"
     record = json.loads(record_path.read_text()) if record_path.exists() else {}
     with torch_threads(args.threads):
-        trainer.encoder()
-        trainer.all_token()
-        bank, samples, labels = trainer.bank(trainer.adapt_split), trainer.adapt_samples(), trainer.labels()
-        held_bank, held = trainer.bank("heldout"), trainer.samples("heldout")
-        pseudo = trainer.recipe.pseudo
-        held_labels = labels_of(all_token, held_bank, held, pseudo)
+        d = stage3_data(args)
+        all_token, storms, root, recipe = d.all_token, d.storms, d.root, d.recipe
+        bank, samples, labels, held_bank, held, held_labels = (d.bank, d.samples, d.labels, d.held_bank,
+                                                               d.held, d.held_labels)
         for variant in ADAPTED:
             path = args.out / f"{variant}.safetensors"
             if path.exists() and variant in record:
@@ -360,26 +383,20 @@ def fit_predictors(args: argparse.Namespace) -> None:
     import dataclasses
 
     from tokenbench.model.build import build_reducer
-    from tokenbench.profiles import get_profile
     from tokenbench.train.loop import fit
-    from tokenbench.train.trainer import Trainer, torch_threads
-    from tokenbench.train.weights_dirs import default_data_dir
+    from tokenbench.train.trainer import torch_threads
 
     path = args.out / "predictor-fits.json"
     record: dict = json.loads(path.read_text()) if path.exists() else {}
     if all(name in record for name in PREDICTOR_FITS):
         raise SystemExit(f"{path} holds every fit: finished results are not overwritten")
-    prof = get_profile(args.profile)
-    root, all_token, _ = load_models(args.profile, args.weights)
-    trainer = Trainer(prof, root, args.data or default_data_dir(prof.name), None, "base", progress=True)
-    recipe, t, n = trainer.recipe.replicated_fit(), prof.frames, prof.tokens_per_frame
     args.out.mkdir(parents=True, exist_ok=True)
     with torch_threads(args.threads):
-        trainer.encoder()
-        trainer.all_token()
-        bank, samples, labels = trainer.bank(trainer.adapt_split), trainer.adapt_samples(), trainer.labels()
-        held_bank, held = trainer.bank("heldout"), trainer.samples("heldout")
-        held_labels = labels_of(all_token, held_bank, held, recipe.pseudo)
+        d = stage3_data(args)
+        prof, all_token, recipe = d.profile, d.all_token, d.recipe
+        bank, samples, labels, held_bank, held, held_labels = (d.bank, d.samples, d.labels, d.held_bank,
+                                                               d.held, d.held_labels)
+        t, n = prof.frames, prof.tokens_per_frame
         for name, (scale, steps) in PREDICTOR_FITS.items():
             if name in record:  # resumable: a finished fit is kept
                 continue
@@ -398,9 +415,8 @@ def fit_predictors(args: argparse.Namespace) -> None:
                          steps=steps), recipe.seed, f"predictor fit {name}", True)
             red.eval()
             with torch.inference_mode():
-                fake = type("M", (), {"reducer": red})
-                held_scores = predictor_scores(fake, held_bank, held) / factor
-                train_scores = predictor_scores(fake, bank, samples) / factor
+                held_scores = predictor_scores(red, held_bank, held) / factor
+                train_scores = predictor_scores(red, bank, samples) / factor
             record[name] = {"label_scale": scale, "steps": steps, "fit": report.to_dict(),
                             "heldout": fit_to_labels(held_scores, held_labels, t, n, 120),
                             "train": fit_to_labels(train_scores, labels, t, n, 120)}
@@ -427,26 +443,20 @@ def refit(args: argparse.Namespace) -> None:
     from safetensors.torch import save_file
 
     from tokenbench.atomic import atomic_path
-    from tokenbench.profiles import get_profile
     from tokenbench.train.adapt import adapt_reducer
     from tokenbench.train.checkpoints import prefixed
     from tokenbench.train.evaluate import open_loop_errors
-    from tokenbench.train.trainer import Trainer, torch_threads, with_reducer
-    from tokenbench.train.weights_dirs import default_data_dir
+    from tokenbench.train.trainer import torch_threads, with_reducer
 
-    prof = get_profile(args.profile)
-    root, all_token, _ = load_models(args.profile, args.weights)
-    trainer = Trainer(prof, root, args.data or default_data_dir(prof.name), None, "base", progress=True)
-    recipe, t, n = trainer.recipe.replicated_fit(), prof.frames, prof.tokens_per_frame
     args.out.mkdir(parents=True, exist_ok=True)
     record_path = args.out / "refit.json"
     record = json.loads(record_path.read_text()) if record_path.exists() else {}
     with torch_threads(args.threads):
-        trainer.encoder()
-        trainer.all_token()
-        bank, samples, labels = trainer.bank(trainer.adapt_split), trainer.adapt_samples(), trainer.labels()
-        held_bank, held = trainer.bank("heldout"), trainer.samples("heldout")
-        held_labels = labels_of(all_token, held_bank, held, recipe.pseudo)
+        d = stage3_data(args)
+        root, recipe, trainer = d.root, d.recipe, d.trainer
+        bank, samples, labels, held_bank, held, held_labels = (d.bank, d.samples, d.labels, d.held_bank,
+                                                               d.held, d.held_labels)
+        t, n = d.profile.frames, d.profile.tokens_per_frame
         for name, rid in SCALED.items():
             path = args.out / f"{name}.safetensors"
             if path.exists() and name in record:
@@ -457,7 +467,7 @@ def refit(args: argparse.Namespace) -> None:
             fit = adapt_reducer(model, bank, samples, recipe, labels, progress=True)
             errors = open_loop_errors(model, held_bank, held, seed=recipe.seed)
             with torch.inference_mode():
-                scores = predictor_scores(model, held_bank, held) * model.reducer.score_scale
+                scores = predictor_scores(model.reducer, held_bank, held) * model.reducer.score_scale
                 predictor_fit = fit_to_labels(scores, held_labels, t, n, 120)
             tensors = {**prefixed(model.projector, "projector"), **prefixed(model.head, "head"),
                        **prefixed(model.reducer, "reducer")}
