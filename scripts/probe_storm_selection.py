@@ -171,22 +171,11 @@ class LabelledDriver:
 
     @torch.inference_mode()
     def step(self, rgb, bev, speed: float, instruction: str, generator=None) -> np.ndarray:
-        from tokenbench.model.text import trim_padding
         from tokenbench.train.pseudo_labels import pseudo_labels
 
-        d, dev = self.inner, self.inner.device
-        frame = d.model.encode_frame(
-            torch.as_tensor(np.ascontiguousarray(rgb), device=dev).unsqueeze(0),
-            torch.as_tensor(np.ascontiguousarray(bev), device=dev).unsqueeze(0),
-            torch.tensor([float(speed)], device=dev),
-        )
-        d.history.push(frame)
-        if instruction != d._text:
-            d._ids, d._mask = trim_padding(*d.model.encode_text([instruction]))
-            d._text = instruction
-        window = d.history.window()
-        labels = pseudo_labels(self.labeller, window, d._ids, d._mask, self.causal, self.normalise)
-        wp = d.model.forward_tokens(window, d._ids, d._mask, pseudo_labels=labels)
+        window, ids, mask = self.inner.observe(rgb, bev, speed, instruction)
+        labels = pseudo_labels(self.labeller, window, ids, mask, self.causal, self.normalise)
+        wp = self.inner.model.forward_tokens(window, ids, mask, pseudo_labels=labels)
         return wp[0].float().cpu().numpy().astype(np.float32)
 
 

@@ -101,6 +101,16 @@ class StreamingDriver:
         instruction: str,
         generator: torch.Generator | None = None,
     ) -> np.ndarray:
+        window, ids, mask = self.observe(rgb, bev, speed, instruction)
+        wp = self.model.forward_tokens(window, ids, mask, generator=generator)
+        return wp[0].float().cpu().numpy().astype(np.float32)
+
+    @torch.inference_mode()
+    def observe(
+        self, rgb: np.ndarray, bev: np.ndarray, speed: float, instruction: str
+    ) -> tuple[FrameTokens, Tensor, Tensor]:
+        """Encode the new frame into the ring buffer (and the instruction if it changed); return this
+        step's window [1, T*N, ...] and the trimmed text ids / mask [1, L]."""
         dev = self.device
         frame = self.model.encode_frame(
             torch.as_tensor(np.ascontiguousarray(rgb), device=dev).unsqueeze(0),
@@ -111,5 +121,4 @@ class StreamingDriver:
         if instruction != self._text:
             self._ids, self._mask = trim_padding(*self.model.encode_text([instruction]))
             self._text = instruction
-        wp = self.model.forward_tokens(self.history.window(), self._ids, self._mask, generator=generator)
-        return wp[0].float().cpu().numpy().astype(np.float32)
+        return self.history.window(), self._ids, self._mask
