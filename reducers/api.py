@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor, nn
@@ -174,6 +174,12 @@ class Reducer(nn.Module):
         """MACs of the reducer's learned importance predictor alone (batch 1, as `macs`), or None when
         it has none. Reports plot it against T (SToRM Table VI); a subclass with a predictor overrides."""
         return None
+
+    def training_key(self) -> dict[str, Any]:
+        """Hyperparameters beyond id and budget that change what training this reducer produces, for
+        checkpoint hashes: a checkpoint trained under other values is then refused, not reused. {} (the
+        default) when the construction defaults are all there is; a subclass with such a choice overrides."""
+        return {}
 
     def required_signals(self, training: bool) -> frozenset[str]:
         return self.signals | (self.train_signals if training else frozenset())

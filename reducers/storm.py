@@ -24,14 +24,16 @@ Registered variants (paper Tables IV and V), each a `StormVariant` on the same c
     storm-transformer            Transformer   yes      hard
     storm-transformer-nowindow   Transformer   no       hard
 
-`score_scale` (default 1.0: eq. 8 literally, s = W5 U, as every shipped SToRM checkpoint was trained)
-multiplies the predictor's output, s = score_scale * W5 U: the same function class and the same top-K
-(a positive constant never changes a ranking), a different conditioning of the score fit. AdamW's
-steps are fixed in parameter units, so with s = W5 U the scores move by about the learning rate per
-step while sum-1 pseudo-labels over T*N tokens are about 1/(T*N) and differ between tokens by less; at
-the default profile's 150 stage-3 steps the predictor then fits its labels at chance (top-K overlap 0.26
-against chance 0.20), and with score_scale = 1/(T*N) (the labels in units of the uniform label) it fits
-them (0.51): reports/probe-storm-selection/. An optimisation choice where the paper is silent.
+`score_scale` multiplies the predictor's output, s = score_scale * W5 U: the same function class and the
+same top-K (a positive constant never changes a ranking), a different conditioning of the score fit.
+The default, None, is 1/(T*N): the scores in units of the uniform label. AdamW's steps are fixed in
+parameter units, so with eq. 8 literally (score_scale = 1.0, how every SToRM checkpoint before session
+29 was trained) the scores move by about the learning rate per step while sum-1 pseudo-labels over T*N
+tokens are about 1/(T*N) and differ between tokens by less; at the default profile's 150 stage-3 steps
+the predictor then fitted its labels at chance (held-out per-frame top-K overlap 0.26 against chance
+0.20), and at 1/(T*N) it fits them (0.51): reports/probe-storm-selection/. An optimisation choice where
+the paper is silent, taken on the method's own objective (the predictor must imitate its labels), not
+on driving; `training_key` puts it in the checkpoint hash.
 
 Deviations and choices (see also the two part modules): parameters are sized for the construction geometry
 (frames, tokens_per_frame, dim), so any other runtime T, N or D is a ValueError; the output tokens live in
@@ -94,7 +96,7 @@ class SToRM(Reducer):
         head_dim: int = 64,
         temperature: float = 1.0,
         score_weight: float = 50.0,
-        score_scale: float = 1.0,
+        score_scale: float | None = None,
         transformer_head_dim: int = 64,
         transformer_ffn_ratio: int = 2,
         **geometry: Any,
@@ -103,6 +105,8 @@ class SToRM(Reducer):
         dim, frames, tokens_per_frame = self.dim, self.frames, self.tokens_per_frame
         if score_weight < 0:
             raise ValueError(f"score_weight (lambda) must be >= 0, got {score_weight}")
+        if score_scale is None:
+            score_scale = 1.0 / (frames * tokens_per_frame)  # the uniform label's value
         if not score_scale > 0:
             raise ValueError(f"score_scale must be > 0, got {score_scale}")
         v = self.variant
@@ -115,6 +119,10 @@ class SToRM(Reducer):
         self.acm: AnchorContextMerge | None = None
         if v.merge != "none":
             self.acm = AnchorContextMerge(dim, head_dim=head_dim, mode=v.merge, temperature=temperature)
+
+    def training_key(self) -> dict[str, Any]:
+        # 1.0 (eq. 8 literally) is left out, so that checkpoints trained before the option keep their hashes
+        return {} if self.score_scale == 1.0 else {"score_scale": self.score_scale}
 
     def check_geometry(self, ctx: Context, d: int) -> None:
         if (ctx.T, ctx.N, d) != (self.frames, self.tokens_per_frame, self.dim):

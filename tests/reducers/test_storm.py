@@ -259,7 +259,7 @@ def test_predictor_learns_only_from_the_score_loss(rid):
 @pytest.mark.parametrize("rid", ["storm", "storm-anchors"])
 def test_score_scale_scales_the_scores_and_keeps_the_selection(rid):
     x = torch.randn(2, 27, 16)
-    plain, scaled = make(rid), make(rid, score_scale=1 / 27)
+    plain, scaled = make(rid, score_scale=1.0), make(rid, score_scale=1 / 27)
     assert torch.equal(torch.cat([p.flatten() for p in plain.parameters()]),
                        torch.cat([p.flatten() for p in scaled.parameters()]))  # the same weights
     ctx_p, ctx_s = Context(T=3, N=9), Context(T=3, N=9)
@@ -274,6 +274,15 @@ def test_score_scale_scales_the_scores_and_keeps_the_selection(rid):
     for bad in (0.0, -1.0):
         with pytest.raises(ValueError, match="score_scale"):
             make(rid, score_scale=bad)
+
+
+@pytest.mark.parametrize("rid", ["storm", "storm-anchors", "storm-transformer-nowindow"])
+def test_the_default_score_scale_is_the_uniform_label_and_is_in_the_training_key(rid):
+    default, literal = make(rid), make(rid, score_scale=1.0)  # make's geometry: T=3, N=9
+    assert default.score_scale == pytest.approx(1 / 27)
+    assert default.training_key() == {"score_scale": default.score_scale}
+    assert literal.training_key() == {}  # eq. 8 literally: the hashes of checkpoints from before it
+    assert make(rid, score_scale=0.5).training_key() == {"score_scale": 0.5}
 
 
 def fit_scores(score_scale: float, steps: int = 40) -> tuple[float, float]:

@@ -487,6 +487,21 @@ def test_batch_balancing_enters_the_hashes_unless_uniform():
     assert adapt_hash(model, kind) != adapt_hash(model, none)
 
 
+def test_a_reducers_training_key_enters_the_adapt_hash_and_an_empty_one_does_not():
+    from tokenbench.train.hashes import adapt_hash
+
+    recipe = Recipe.for_profile(P)
+    storm = build_mllm(P, "storm", seed=0)
+    default_hash = adapt_hash(storm, recipe)
+    storm.reducer.score_scale = 1.0  # eq. 8 literally: no key, the hash of checkpoints from before it
+    assert storm.reducer.training_key() == {}
+    assert adapt_hash(storm, recipe) != default_hash
+    storm.reducer.score_scale = 0.5
+    assert len({adapt_hash(storm, recipe), default_hash}) == 2
+    rand = build_mllm(P, "random", seed=0)
+    assert rand.reducer.training_key() == {}
+
+
 def test_stale_copies_of_shipped_weights_are_replaced_and_trained_ones_kept(packaged_smoke):
     import shutil
 

@@ -6,7 +6,8 @@
     all-token  behaviour-cloning hash + DAgger recipe (the same as behaviour cloning's with no DAgger);
                with several rounds, round r = round r-1's hash + the per-round recipe + r
     adapt      all-token hash + reducer id + budget + adaptation recipe (+ pseudo-label recipe for the
-               reducers whose train_signals include pseudo_labels)
+               reducers whose train_signals include pseudo_labels; + the reducer's `training_key()`,
+               e.g. SToRM's score_scale, when it is not empty)
     (all-token with a DAgger round, and adapt: + the batch balancing, when it is not "none")
     (every stage-2 and stage-3 hash: + the waypoint loss's lateral weight, when it is not 1)
     (all-token, and so adapt, of a training replicate S > 0: + S; the rounds before the last are shared)
@@ -143,9 +144,17 @@ def adapt_hash(model: DrivingMLLM, recipe: Recipe) -> str:
             "samples": recipe.adapt_samples,
             "pseudo": dataclasses.asdict(recipe.pseudo) if needs_pseudo_labels(red) else None,
         }
+        | reducer_key(red)
         | balance_key(recipe)
         | loss_key(recipe)
     )
+
+
+def reducer_key(red: reducers.Reducer) -> dict:
+    """The reducer's own training-relevant hyperparameters (`Reducer.training_key`), hashed only when
+    there are any: reducers without such choices keep their hashes."""
+    key = red.training_key()
+    return {"reducer_hparams": key} if key else {}
 
 
 def loss_key(recipe: Recipe) -> dict:
