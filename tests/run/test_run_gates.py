@@ -4,8 +4,9 @@ FLOP gates are exact integers, re-derived here independently of the code under t
   * the paper-scale LLM projections that fill `tflops_llava7b` / `tflops_tinyllava` equal the closed-form
     prefill MACs of the published Llama-2-7B and TinyLlama-1.1B configs (docs cost-measurement §2);
   * SToRM's sliding-window predictor is exactly linear in T and the no-window one is not (Table VI).
-The quality gate drives a fixed route subset with the shipped default weights and checks DS against the
-band recorded in benchmarks/baseline/quality.json; it is skipped, saying why, until both exist.
+The quality gate drives a fixed route subset with the shipped default weights and checks each gated
+reducer's DS against its band in benchmarks/baseline/quality.json; it is skipped, saying why, until both
+exist.
 """
 
 from __future__ import annotations
@@ -63,15 +64,19 @@ def test_quality_gate_on_shipped_default_weights(tmp_path):
     weights = PACKAGED_WEIGHTS / "default"
     if not (weights / "encoder.safetensors").exists():
         pytest.skip(f"no shipped default weights in {weights} yet (the quality gate needs them)")
-    if gate.get("ds_min") is None:
-        pytest.skip(f"{QUALITY} has no DS band yet: fill it from `{gate['command']}`")
+    bands = gate.get("bands") or {}
+    if not bands or any(b.get("ds_min") is None for b in bands.values()):
+        pytest.skip(f"{QUALITY} has no DS bands yet: fill them from `{gate['command']}`")
     from runhelpers import cli, read_csv
 
     out = tmp_path / "quality"
     args = gate["command"].split()[2:]  # after "tokenbench run"
     assert cli("run", *args, "--out", out, "--no-plots", "--no-progress") in (0, 1)
     rows = [r for r in read_csv(out / "results.csv") if r["status"] == "ok"]
-    assert rows, "the quality run finished no cell"
-    ds = sum(float(r["ds"]) for r in rows) / len(rows)
-    band = (gate["ds_min"], gate["ds_max"])
-    assert band[0] <= ds <= band[1], f"DS {ds:.1f} outside the band {band}"
+    assert {r["reducer"] for r in rows} == set(bands), "the quality run did not finish every gated reducer"
+    for reducer, band in sorted(bands.items()):
+        ds = [float(r["ds"]) for r in rows if r["reducer"] == reducer]
+        mean = sum(ds) / len(ds)
+        assert band["ds_min"] <= mean <= band["ds_max"], (
+            f"{reducer}: DS {mean:.1f} outside the band [{band['ds_min']}, {band['ds_max']}]"
+        )
