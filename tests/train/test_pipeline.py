@@ -423,6 +423,28 @@ def test_stage3_parent_drops_its_data_before_starting_workers(trained, tmp_path,
     assert created and seen["cached"] == []
 
 
+def test_stage3_in_this_process_fits_at_the_workers_one_thread(trained, tmp_path, monkeypatch):
+    """--workers 1 and --workers N give the same stage-3 weights: every fit runs at one torch thread
+    (at 2 threads SToRM's hard argmax turned last-bit differences into other weights)."""
+    import shutil
+
+    import torch
+
+    from tokenbench.train import pipeline
+
+    data, w = trained
+    fresh = tmp_path / "w"
+    shutil.copytree(w, fresh)
+    shutil.rmtree(fresh / "proxy" / "adapt")
+    seen = []
+    monkeypatch.setattr(pipeline.Trainer, "adapt", lambda self, rid, budget: seen.append(
+        (rid, torch.get_num_threads())))
+    ensure_trained(P, ["random", "storm"], "finetune", data_dir=data, weights_dir=fresh, progress=False,
+                   workers=1, threads=2)
+    assert seen == [("random", pipeline.STAGE3_THREADS), ("storm", pipeline.STAGE3_THREADS)]
+    assert pipeline.STAGE3_THREADS == 1
+
+
 def test_dagger_collection_in_worker_processes_equals_one_process(trained, tmp_path):
     """Episodes are spread over worker processes one per task; the manifest comes out in plan order
     with the same episodes as a one-process collection."""
