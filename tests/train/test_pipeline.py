@@ -445,6 +445,26 @@ def test_stage3_in_this_process_fits_at_the_workers_one_thread(trained, tmp_path
     assert pipeline.STAGE3_THREADS == 1
 
 
+def test_every_stage3_fit_pins_one_thread_and_restores_the_callers(trained, monkeypatch):
+    """adapt_reducer itself fits at STAGE3_THREADS, so pilot scripts calling it directly fit as the
+    pipeline does."""
+    import torch
+
+    from tokenbench.train import adapt
+    from tokenbench.train.trainer import Trainer, torch_threads, with_reducer
+
+    data, w = trained
+    trainer = Trainer(P, w, data, None, "base", progress=False)
+    trainer.encoder(), trainer.all_token()  # finished: loaded, not trained
+    model = with_reducer(trainer.base, "random", P.budget, trainer.recipe.seed)
+    seen = []
+    monkeypatch.setattr(adapt, "fit", lambda *a, **k: seen.append(torch.get_num_threads()))
+    with torch_threads(2):
+        adapt.adapt_reducer(model, trainer.bank(trainer.adapt_split), trainer.adapt_samples(), trainer.recipe)
+        assert torch.get_num_threads() == 2
+    assert seen == [adapt.STAGE3_THREADS] == [1]
+
+
 def test_dagger_collection_in_worker_processes_equals_one_process(trained, tmp_path):
     """Episodes are spread over worker processes one per task; the manifest comes out in plan order
     with the same episodes as a one-process collection."""

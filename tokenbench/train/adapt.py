@@ -18,6 +18,13 @@ from .data import FeatureBank, SampleSet
 from .loop import FitReport, fit
 from .objective import driving_loss
 from .recipe import Recipe
+from .threads import torch_threads
+
+# torch threads of every stage-3 fit, wherever it runs (the pipeline's workers or its own process, a
+# pilot script): other thread counts sum in another order, and SToRM's hard Gumbel argmax turns those
+# last-bit differences into other weights (session 29: storm @ 120 open-loop l1 1.392 at 2 threads
+# against 1.512 at 1), so the thread count would change what stage 3 produces
+STAGE3_THREADS = 1
 
 
 def adapt_reducer(
@@ -40,19 +47,20 @@ def adapt_reducer(
     model.head.train()
     red.train()
     try:
-        return fit(
-            params,
-            lambda idx, step: driving_loss(
-                model, bank, samples, idx, step, recipe.seed, labels if needs else None,
-                lateral_weight=recipe.lateral_weight,
-            ),
-            len(samples),
-            recipe.adapt,
-            recipe.seed,
-            f"stage 3: {red.id}@{red.budget}",
-            progress,
-            weights=sample_weights(samples.kinds, recipe.balance),
-        )
+        with torch_threads(STAGE3_THREADS):
+            return fit(
+                params,
+                lambda idx, step: driving_loss(
+                    model, bank, samples, idx, step, recipe.seed, labels if needs else None,
+                    lateral_weight=recipe.lateral_weight,
+                ),
+                len(samples),
+                recipe.adapt,
+                recipe.seed,
+                f"stage 3: {red.id}@{red.budget}",
+                progress,
+                weights=sample_weights(samples.kinds, recipe.balance),
+            )
     finally:
         model.eval()
         for p in red.parameters():

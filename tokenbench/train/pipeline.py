@@ -21,8 +21,9 @@ Resumable at stage granularity: a stage whose checkpoint exists with the current
 (never retrained, never overwritten); one with another hash is refused (CheckpointError). Encoder features
 and pseudo-labels are cached under <data>/cache/, keyed by the hash of what produced them. Stage 3 can
 run its reducers, and the DAgger collection its tracks, in several worker processes (`workers`), one
-torch thread each; stage 3 in this process also fits at one thread (`STAGE3_THREADS`), so that `workers`
-never changes its weights; the other single-process stages use `recipe.threads` (0 = every core).
+torch thread each; stage 3 in this process also runs at one thread (`adapt.STAGE3_THREADS`, which
+every stage-3 fit pins), so that `workers` never changes its weights; the other single-process stages
+use `recipe.threads` (0 = every core).
 
 Files: this one decides what runs (and runs stage 3 in worker processes); `trainer.py` holds each
 stage's code (`Trainer`); `dagger_workers.py` the DAgger collection processes; `weights_dirs.py`
@@ -40,13 +41,11 @@ import reducers as reducer_lib
 from tokenbench.model.build import resolve_profile
 from tokenbench.profiles import PROTOCOLS, Profile
 
+from .adapt import STAGE3_THREADS
 from .checkpoints import is_finished
 from .hashes import needs_pseudo_labels
 from .trainer import Trainer, log, torch_threads, with_reducer
 from .weights_dirs import default_data_dir, default_weights_dir, is_packaged, user_weights_dir
-
-# torch threads of every stage-3 fit, in worker processes or in this one
-STAGE3_THREADS = 1
 
 
 def expand_reducers(items: Sequence[str]) -> list[str]:
@@ -136,10 +135,7 @@ def ensure_trained(
             trainer.release_data()  # the parent and N workers each holding every frame ran out of memory
             run_workers(prof, todo, budget, root, data, llm, llm_size, workers, replicate)
         else:
-            # one torch thread, as in the workers: other thread counts sum in another order, and SToRM's
-            # hard Gumbel argmax turns those last-bit differences into other weights (session 29: storm
-            # @ 120 open-loop l1 1.392 at 2 threads against 1.512 in workers), so --workers would
-            # change what stage 3 produces
+            # the workers' one thread for the open-loop evaluation too (the fit pins it itself, adapt.py)
             with torch_threads(STAGE3_THREADS):
                 for rid in todo:
                     trainer.adapt(rid, budget)

@@ -18,8 +18,6 @@ import gc
 import json
 import sys
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -66,22 +64,11 @@ from .hashes import (
 from .keyframes import copycat_errors, keyframe_weights
 from .pseudo_labels import pseudo_labels
 from .recipe import Recipe
+from .threads import torch_threads  # noqa: F401  (re-exported: pipeline and scripts import it from here)
 
 
 def log(msg: str) -> None:
     print(f"[tokenbench train] {msg}", file=sys.stderr, flush=True)
-
-
-@contextmanager
-def torch_threads(n: int) -> Iterator[None]:
-    """torch's intra-op threads set to n (at least 1) inside the block, restored after it."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(max(1, int(n)))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
-
 
 
 def with_reducer(base: DrivingMLLM, reducer: str, budget: int, seed: int) -> DrivingMLLM:
