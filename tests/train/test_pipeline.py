@@ -791,6 +791,22 @@ def test_stage2_step_time_script_times_both_proxy_sizes(load_script, monkeypatch
     assert lines[2].startswith("large proxy LLM: ")
 
 
+def test_stage2_step_time_script_times_the_compiled_layers(load_script, monkeypatch, capsys):
+    """--compile: one more line, the base LLM with its decoder layers under torch.compile, against eager."""
+    module = load_script("stage2_step_time")
+    argv = ["stage2_step_time.py", "--profile", "smoke", "--repeats", "1", "--threads", "1", "--compile"]
+    monkeypatch.setattr("sys.argv", argv)
+    threads = torch.get_num_threads()
+    try:
+        module.main()
+    finally:
+        torch.set_num_threads(threads)
+    out = capsys.readouterr().out
+    assert "first (compiling) step" in out
+    compiled = [line for line in out.splitlines() if line.startswith("base  proxy LLM, compiled: ")]
+    assert len(compiled) == 1 and "x eager); stage-2 fits" in compiled[0]
+
+
 def test_speed_probe_reads_the_slope_over_the_shift_applied(load_script):
     """probe_speed_reliance.summarise: groups by the expert's plan against v, slope = d(plan)/d(input)."""
     module = load_script("probe_speed_reliance")
