@@ -65,6 +65,16 @@ def test_real_smoke_run_end_to_end(first_run):
     assert (out / "plots" / "kept_tokens.png").exists(), (out / "plots").iterdir()
 
 
+def test_every_cell_records_the_cpu_that_drove_it(first_run):
+    """Closed loops reproduce exactly on one CPU only, so each cell names its worker's (docs/run.md)."""
+    from tokenbench.cost.pipeline import cpu_name
+
+    _, out, _ = first_run
+    rows = read_csv(out / "results.csv")
+    assert {r["cpu"] for r in rows} == {cpu_name()} and cpu_name()
+    assert "| cpu |" in (out / "report.md").read_text()  # the report's provenance table
+
+
 def test_reducer_gflops_in_the_csv_are_the_declared_macs(first_run):
     import reducers
     from tokenbench.profiles import get_profile

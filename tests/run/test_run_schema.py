@@ -73,7 +73,7 @@ def test_csv_written_before_a_column_was_added_reads_with_its_default(tmp_path):
     old = [c for c in COLUMNS if c not in ADDED_COLUMNS]  # a schema-v1 file: no `replicate`
     path.write_text(",".join(old) + "\n" + ",".join("3" if c == "run" else "" for c in old) + "\n")
     (row,) = read_results_csv(path)
-    assert row["replicate"] == 0 and row["run"] == 3
+    assert row["replicate"] == 0 and row["cpu"] == "" and row["run"] == 3
 
 
 def test_docs_render_the_current_schema_and_defaults():

@@ -84,6 +84,8 @@ def worker_provenance() -> dict[str, Any]:
     """Where and with what a cell was driven (the worker's own environment)."""
     from importlib.metadata import PackageNotFoundError, version
 
+    from tokenbench.cost.pipeline import cpu_name
+
     def ver(pkg: str) -> str:
         try:
             return version(pkg)
@@ -92,6 +94,7 @@ def worker_provenance() -> dict[str, Any]:
 
     return {
         "host": socket.gethostname(),
+        "cpu": cpu_name(),
         "tokenbench_version": ver("tokenbench"),
         "torch_version": ver("torch"),
         "transformers_version": ver("transformers"),

@@ -200,7 +200,7 @@ def table_infractions(df: pd.DataFrame, budget: int, track: str) -> str:
 def provenance(df: pd.DataFrame) -> str:
     keys = ["profile", "protocol", "seed", "device", "dtype", "threads", "attn_backend", "cost_device_name",
             "git_commit", "git_dirty", "tokenbench_version", "torch_version", "transformers_version",
-            "highway_env_version", "python_version", "host", "weights_hash", "config_hash"]
+            "highway_env_version", "python_version", "host", "cpu", "weights_hash", "config_hash"]
     body = [[k, ", ".join(str(v) for v in dict.fromkeys(df[k]) if v is not None) or "–"] for k in keys]
     return table(["field", "value(s)"], body)
 

@@ -113,6 +113,9 @@ SCHEMA: tuple[Column, ...] = (
     _C("attn_backend", "str", "", "LLM attention implementation of the cost measurement (sdpa/eager/...)"),
     _C("cost_device_name", "str", "", "the device that measured the cost (CPU model or GPU name)"),
     _C("host", "str", "", "host name of the worker that drove the cell"),
+    _C("cpu", "str", "",
+       "the worker's CPU model and widest vector extension, e.g. 'AMD EPYC (avx2)': closed loops reproduce "
+       "exactly on one CPU, not across ('' in files written before this column)"),
     _C("git_commit", "str", "", "git commit of the driver's checkout ('unknown' outside a git checkout)"),
     _C("git_dirty", "bool", "", "true if the checkout had uncommitted changes"),
     _C("tokenbench_version", "str", "", "tokenbench package version"),
@@ -126,7 +129,7 @@ SCHEMA: tuple[Column, ...] = (
 )
 COLUMNS: tuple[str, ...] = tuple(c.name for c in SCHEMA)
 # Columns added after schema version 1, with the value a file written before them reads with.
-ADDED_COLUMNS: dict[str, Any] = {"replicate": 0}
+ADDED_COLUMNS: dict[str, Any] = {"replicate": 0, "cpu": ""}
 COLUMN_TYPES: dict[str, str] = {c.name: c.type for c in SCHEMA}
 # Columns that describe how expensive a step is rather than how well it drives (they differ run to run).
 COST_COLUMNS: tuple[str, ...] = (
@@ -135,7 +138,7 @@ COST_COLUMNS: tuple[str, ...] = (
 )
 # Columns that legitimately differ between two runs of the same grid (timing, where, when, which commit).
 NONDETERMINISTIC_COLUMNS: tuple[str, ...] = COST_COLUMNS + (
-    "wall_s", "host", "git_commit", "git_dirty", "attempts",
+    "wall_s", "host", "cpu", "git_commit", "git_dirty", "attempts",
 )
 
 
