@@ -771,17 +771,22 @@ def test_the_round2_pilot_trains_what_two_dagger_rounds_train(trained, tmp_path,
         torch.testing.assert_close(pilot[k], pipeline[k], rtol=0, atol=0, msg=k)
 
 
-def test_stage2_step_time_script_times_both_proxy_sizes(load_script, monkeypatch, capsys):
-    """scripts/stage2_step_time.py on the smoke profile: one timed step per LLM size, the recipe's steps."""
+def stage2_step_time_output(load_script, monkeypatch, capsys, *flags: str) -> str:
+    """What scripts/stage2_step_time.py prints on the smoke profile (one timed step, one thread)."""
     module = load_script("stage2_step_time")
-    argv = ["stage2_step_time.py", "--profile", "smoke", "--repeats", "1", "--threads", "1", "--ops"]
+    argv = ["stage2_step_time.py", "--profile", "smoke", "--repeats", "1", "--threads", "1", *flags]
     monkeypatch.setattr("sys.argv", argv)
     threads = torch.get_num_threads()
     try:
         module.main()
     finally:
         torch.set_num_threads(threads)  # the script sets the process's threads
-    out = capsys.readouterr().out
+    return capsys.readouterr().out
+
+
+def test_stage2_step_time_script_times_both_proxy_sizes(load_script, monkeypatch, capsys):
+    """scripts/stage2_step_time.py on the smoke profile: one timed step per LLM size, the recipe's steps."""
+    out = stage2_step_time_output(load_script, monkeypatch, capsys, "--ops")
     assert "aten::mm" in out  # --ops: the operator table of the base step
     lines = [line for line in out.strip().splitlines() if "proxy LLM" in line or line.startswith("profile")]
     recipe = Recipe.for_profile(P)
@@ -793,15 +798,7 @@ def test_stage2_step_time_script_times_both_proxy_sizes(load_script, monkeypatch
 
 def test_stage2_step_time_script_times_the_compiled_layers(load_script, monkeypatch, capsys):
     """--compile: one more line, the base LLM with its decoder layers under torch.compile, against eager."""
-    module = load_script("stage2_step_time")
-    argv = ["stage2_step_time.py", "--profile", "smoke", "--repeats", "1", "--threads", "1", "--compile"]
-    monkeypatch.setattr("sys.argv", argv)
-    threads = torch.get_num_threads()
-    try:
-        module.main()
-    finally:
-        torch.set_num_threads(threads)
-    out = capsys.readouterr().out
+    out = stage2_step_time_output(load_script, monkeypatch, capsys, "--compile")
     assert "first (compiling) step" in out
     compiled = [line for line in out.splitlines() if line.startswith("base  proxy LLM, compiled: ")]
     assert len(compiled) == 1 and "x eager); stage-2 fits" in compiled[0]
