@@ -138,7 +138,8 @@ def train(args: argparse.Namespace) -> None:
     from tokenbench.train import weights_dir
     from tokenbench.train.adapt import adapt_reducer
     from tokenbench.train.evaluate import open_loop_errors
-    from tokenbench.train.trainer import Trainer, torch_threads
+    from tokenbench.train.threads import torch_threads
+    from tokenbench.train.trainer import Trainer
     from tokenbench.train.weights_dirs import default_data_dir
 
     prof = get_profile(args.profile)

@@ -88,7 +88,8 @@ from tokenbench.train.checkpoints import (  # noqa: E402
 from tokenbench.train.hashes import needs_pseudo_labels  # noqa: E402
 from tokenbench.train.recipe import Recipe, apply_overrides, parse_overrides  # noqa: E402
 from tokenbench.train.ship import as_shipped  # noqa: E402
-from tokenbench.train.trainer import Trainer, torch_threads, with_reducer  # noqa: E402
+from tokenbench.train.threads import torch_threads  # noqa: E402
+from tokenbench.train.trainer import Trainer, with_reducer  # noqa: E402
 
 # Recipe fields a refit of the last round may override: how the last round and stage 3 are fitted.
 # Anything else (the data, the encoder, the DAgger collection, the rounds) would make the copied

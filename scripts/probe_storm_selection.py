@@ -284,7 +284,7 @@ def stage3_data(args: argparse.Namespace) -> Stage3Data:
 
 @torch.inference_mode()
 def openloop(args: argparse.Namespace) -> None:
-    from tokenbench.train.trainer import torch_threads
+    from tokenbench.train.threads import torch_threads
 
     path = args.out / "openloop.json"
     if path.exists():
@@ -332,7 +332,7 @@ def train(args: argparse.Namespace) -> None:
     from tokenbench.atomic import atomic_path
     from tokenbench.train.adapt import adapt_reducer
     from tokenbench.train.checkpoints import prefixed
-    from tokenbench.train.trainer import torch_threads
+    from tokenbench.train.threads import torch_threads
 
     args.out.mkdir(parents=True, exist_ok=True)
     record_path = args.out / "train.json"
@@ -373,7 +373,7 @@ def fit_predictors(args: argparse.Namespace) -> None:
 
     from tokenbench.model.build import build_reducer
     from tokenbench.train.loop import fit
-    from tokenbench.train.trainer import torch_threads
+    from tokenbench.train.threads import torch_threads
 
     path = args.out / "predictor-fits.json"
     record: dict = json.loads(path.read_text()) if path.exists() else {}
@@ -435,7 +435,8 @@ def refit(args: argparse.Namespace) -> None:
     from tokenbench.train.adapt import adapt_reducer
     from tokenbench.train.checkpoints import prefixed
     from tokenbench.train.evaluate import open_loop_errors
-    from tokenbench.train.trainer import torch_threads, with_reducer
+    from tokenbench.train.threads import torch_threads
+    from tokenbench.train.trainer import with_reducer
 
     args.out.mkdir(parents=True, exist_ok=True)
     record_path = args.out / "refit.json"

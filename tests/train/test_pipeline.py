@@ -451,7 +451,8 @@ def test_every_stage3_fit_pins_one_thread_and_restores_the_callers(trained, monk
     import torch
 
     from tokenbench.train import adapt
-    from tokenbench.train.trainer import Trainer, torch_threads, with_reducer
+    from tokenbench.train.threads import torch_threads
+    from tokenbench.train.trainer import Trainer, with_reducer
 
     data, w = trained
     trainer = Trainer(P, w, data, None, "base", progress=False)
@@ -611,7 +612,7 @@ def test_dagger_round2_pilot_script_runs_on_the_smoke_model(trained, tmp_path, m
     import importlib.util
     from pathlib import Path
 
-    from tokenbench.train.trainer import torch_threads
+    from tokenbench.train.threads import torch_threads
 
     monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
     data, weights = trained
@@ -738,7 +739,8 @@ def test_the_round2_pilot_trains_what_two_dagger_rounds_train(trained, tmp_path,
     from pathlib import Path
 
     from tokenbench.train.checkpoints import dagger_round_path
-    from tokenbench.train.trainer import Trainer, torch_threads
+    from tokenbench.train.threads import torch_threads
+    from tokenbench.train.trainer import Trainer
 
     monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
     monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[2] / "scripts"))
@@ -845,7 +847,8 @@ def test_next_dagger_round_pilot_trains_the_pipelines_next_round(trained, load_s
     import shutil
 
     from tokenbench.train.checkpoints import dagger_round_path, read_meta
-    from tokenbench.train.trainer import Trainer, torch_threads
+    from tokenbench.train.threads import torch_threads
+    from tokenbench.train.trainer import Trainer
 
     data, weights = trained
     module = load_script("pilot_next_dagger_round")
@@ -877,7 +880,8 @@ def test_refit_last_round_pilot_refits_only_the_last_round(trained, load_script,
     stage 3 refitted with another seed (own hashes), everything before it the source's, the source
     untouched; the refit model differs from the source's and drives."""
     from tokenbench.train.checkpoints import adapt_path, behaviour_cloning_path, read_meta
-    from tokenbench.train.trainer import Trainer, torch_threads, with_reducer
+    from tokenbench.train.threads import torch_threads
+    from tokenbench.train.trainer import Trainer, with_reducer
 
     data, weights = trained
     module = load_script("pilot_refit_last_round")
@@ -962,7 +966,7 @@ def test_refit_pilot_fits_the_squared_loss_and_scores_the_twin_pairs(trained, lo
     recipe in the report); `pairs` scores that model on a twins collection as pilot_vehicle_twins.py
     scores its arms, and never overwrites a row."""
     from tokenbench.train.checkpoints import read_meta
-    from tokenbench.train.trainer import torch_threads
+    from tokenbench.train.threads import torch_threads
 
     data, weights = trained
     module, twins = load_script("pilot_refit_last_round"), load_script("pilot_vehicle_twins")
@@ -1016,7 +1020,8 @@ def test_refit_stage3_trains_on_transplanted_pseudo_labels(trained, load_script,
     from safetensors.torch import save_file
 
     from tokenbench.train.checkpoints import adapt_path, read_meta
-    from tokenbench.train.trainer import Trainer, torch_threads, with_reducer
+    from tokenbench.train.threads import torch_threads
+    from tokenbench.train.trainer import Trainer, with_reducer
 
     data, weights = trained
     module = load_script("pilot_refit_last_round")
@@ -1183,7 +1188,8 @@ def test_training_replicate_refits_what_the_seed_refit_pilot_refits(trained, loa
     import shutil
 
     from tokenbench.train.checkpoints import read_meta
-    from tokenbench.train.trainer import Trainer, torch_threads
+    from tokenbench.train.threads import torch_threads
+    from tokenbench.train.trainer import Trainer
 
     data, weights = trained
     root = tmp_path / "w"

@@ -44,7 +44,8 @@ from tokenbench.profiles import PROTOCOLS, Profile
 from .adapt import STAGE3_THREADS
 from .checkpoints import is_finished
 from .hashes import needs_pseudo_labels
-from .trainer import Trainer, log, torch_threads, with_reducer
+from .threads import torch_threads
+from .trainer import Trainer, log, with_reducer
 from .weights_dirs import default_data_dir, default_weights_dir, is_packaged, user_weights_dir
 
 

@@ -64,7 +64,6 @@ from .hashes import (
 from .keyframes import copycat_errors, keyframe_weights
 from .pseudo_labels import pseudo_labels
 from .recipe import Recipe
-from .threads import torch_threads  # noqa: F401  (re-exported: pipeline and scripts import it from here)
 
 
 def log(msg: str) -> None:
