@@ -203,13 +203,9 @@ def top_overlap(scores: Tensor, labels: Tensor, T: int, N: int, budget: int) -> 
 @torch.inference_mode()
 def labels_of(all_token, bank, samples, pseudo) -> Tensor:
     """The pseudo-labels [S, T*N] of `samples` (an all-token pass each, as the trainer computes them)."""
-    from tokenbench.train.pseudo_labels import pseudo_labels
+    from tokenbench.train.pseudo_labels import sample_labels
 
-    return torch.cat([
-        pseudo_labels(all_token, bank.window(samples.frame_index[idx]), samples.text_ids[idx],
-                      samples.text_mask[idx], pseudo.causal, pseudo.normalise)
-        for idx in torch.arange(len(samples)).split(32)
-    ])
+    return sample_labels(all_token, bank, samples, pseudo.causal, pseudo.normalise, batch=32)
 
 
 def predictor_scores(red: SToRM, bank, samples) -> Tensor:

@@ -83,3 +83,25 @@ def test_pseudo_labels_need_an_all_token_model():
     ids, mask = model.encode_text(["go"])
     with pytest.raises(ValueError, match="all-token"):
         pseudo_labels(model, frames, ids, mask)
+
+
+def test_sample_labels_batch_a_sample_set_over_a_feature_bank():
+    from tokenbench.train.data import FeatureBank, SampleSet
+    from tokenbench.train.pseudo_labels import sample_labels
+
+    model = build_mllm(P, "all")
+    g = torch.Generator().manual_seed(3)
+    n, d = P.tokens_per_frame, model.encoder.config.dim
+    frames = 6
+    bank = FeatureBank(torch.randn(frames, n, d, generator=g).half(), torch.rand(frames, n, generator=g),
+                       torch.randn(frames, n, model.encoder.key_dim, generator=g).half())
+    texts = ["go", "turn left at the next intersection", "stop", "go on", "keep your lane"]
+    ids, mask = model.encode_text(texts)
+    index = torch.randint(0, frames, (len(texts), P.frames), generator=g)
+    samples = SampleSet(index, torch.zeros(len(texts), 10, 2), ids, mask, texts)
+    got = sample_labels(model, bank, samples, batch=2)
+    assert got.shape == (len(texts), P.frames * n) and got.dtype == torch.float32
+    one_by_one = torch.cat([pseudo_labels(model, bank.window(index[i:i + 1]), ids[i:i + 1], mask[i:i + 1])
+                            for i in range(len(texts))])
+    torch.testing.assert_close(got, one_by_one, rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(got.sum(dim=1), torch.ones(len(texts)))

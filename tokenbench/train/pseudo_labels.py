@@ -21,6 +21,7 @@ last layer's self-attention captures its input (the normed hidden states) and it
 Tests compare it with a fully eager pass (`output_attentions=True`).
 
     frames [B, T*N, ...], text [B, L] -> pseudo_labels [B, T*N] float32
+    a bank's samples [S]              -> sample_labels [S, T*N] float32 (in batches)
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ from torch import Tensor, nn
 
 from tokenbench.model.llm import decoder_layers
 from tokenbench.model.mllm import DrivingMLLM
+
+from .data import FeatureBank, SampleSet
 
 
 class LastLayerAttention:
@@ -135,3 +138,24 @@ def pseudo_labels(
     query_valid = torch.cat([torch.ones_like(inputs.text_mask[:, :1]).expand(-1, k), inputs.text_mask], dim=1)
     received = column_means(probs, query_valid, causal)
     return normalise_labels(received[:, :k], normalise)
+
+
+def sample_labels(
+    model: DrivingMLLM,
+    bank: FeatureBank,
+    samples: SampleSet,
+    causal: str = "visible",
+    normalise: str = "sum1",
+    batch: int = 16,
+    progress: bool = False,
+) -> Tensor:
+    """Pseudo-labels [S, T*N] of every sample of a SampleSet over a FeatureBank's frames, `batch` samples
+    per all-token pass (the batch size is part of what the labels are: float sums differ with it)."""
+    from tqdm import tqdm
+
+    out = []
+    for start in tqdm(range(0, len(samples), batch), desc="pseudo-labels", disable=not progress, leave=False):
+        idx = torch.arange(start, min(start + batch, len(samples)))
+        ids, mask = samples.text_ids[idx], samples.text_mask[idx]
+        out.append(pseudo_labels(model, bank.window(samples.frame_index[idx]), ids, mask, causal, normalise))
+    return torch.cat(out).float()

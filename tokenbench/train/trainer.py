@@ -62,7 +62,7 @@ from .hashes import (
     uses_dagger,
 )
 from .keyframes import copycat_errors, keyframe_weights
-from .pseudo_labels import pseudo_labels
+from .pseudo_labels import sample_labels
 from .recipe import Recipe
 
 
@@ -475,25 +475,10 @@ class Trainer:
         path = self.data / "cache" / f"pseudo-labels-{key}.safetensors"
         if path.exists():
             return load_file(str(path))["labels"]
-        from tqdm import tqdm
-
         start = time.perf_counter()
-        bank, out, batch = self.bank(self.adapt_split), [], 16
-        for s in tqdm(
-            range(0, len(samples), batch), desc="pseudo-labels", disable=not self.progress, leave=False
-        ):
-            idx = torch.arange(s, min(s + batch, len(samples)))
-            out.append(
-                pseudo_labels(
-                    self.base,
-                    bank.window(samples.frame_index[idx]),
-                    samples.text_ids[idx],
-                    samples.text_mask[idx],
-                    self.recipe.pseudo.causal,
-                    self.recipe.pseudo.normalise,
-                ).float()
-            )
-        labels = torch.cat(out)
+        pseudo, bank = self.recipe.pseudo, self.bank(self.adapt_split)
+        labels = sample_labels(self.base, bank, samples, pseudo.causal, pseudo.normalise,
+                               progress=self.progress)
         with atomic_path(path) as tmp:
             save_file({"labels": labels}, tmp)
         self.timings["pseudo-labels"] = time.perf_counter() - start
