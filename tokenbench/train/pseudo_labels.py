@@ -150,7 +150,8 @@ def sample_labels(
     progress: bool = False,
 ) -> Tensor:
     """Pseudo-labels [S, T*N] of every sample of a SampleSet over a FeatureBank's frames, `batch` samples
-    per all-token pass (the batch size is part of what the labels are: float sums differ with it)."""
+    per all-token pass (each caller keeps its own: batched float sums need not match bit for bit across
+    batch sizes, and cached labels must reproduce)."""
     from tqdm import tqdm
 
     out = []
