@@ -42,20 +42,26 @@ def tier_pairs(ds: pd.DataFrame, upper: list[str], lower: list[str]) -> tuple[li
     return held, broken
 
 
-def run_std(df: pd.DataFrame, track: str, budget: int) -> pd.DataFrame:
-    """Std of DS over the runs of every (reducer, replicate) on `track` (reduced rows at `budget`, a
-    keep-every-token row at its own)."""
+def rows_at(df: pd.DataFrame, track: str, budget: int) -> pd.DataFrame:
+    """The finished rows on `track`: reduced rows at `budget`, a keep-every-token row at its own."""
     at_track = ok(df[df["track"] == track])
-    rows = pd.concat([reducer_rows(at_track, rid, budget) for rid in dict.fromkeys(at_track["reducer"])])
+    return pd.concat([reducer_rows(at_track, rid, budget) for rid in dict.fromkeys(at_track["reducer"])])
+
+
+def run_std(df: pd.DataFrame, track: str, budget: int) -> pd.DataFrame:
+    """Std of DS over the runs of every (reducer, replicate) on `track` at `budget`."""
+    rows = rows_at(df, track, budget)
     return rows.groupby(["reducer", "replicate"])["ds"].agg(["mean", "std", "count"]).reset_index()
 
 
-def versus(df: pd.DataFrame, other: pd.DataFrame, track: str, replicate: int) -> pd.DataFrame:
+def versus(
+    df: pd.DataFrame, other: pd.DataFrame, track: str, replicate: int, budget: int = 120
+) -> pd.DataFrame:
     """Per reducer: this run's replicate `replicate` and the other run's replicate 0, mean and std of DS
-    over their runs on `track`, and the difference of the means."""
+    over their runs on `track` at `budget`, and the difference of the means."""
     def stats(frame: pd.DataFrame, rep: int) -> pd.DataFrame:
-        rows = ok(frame[(frame["track"] == track) & (frame["replicate"] == rep)])
-        return rows.groupby("reducer")["ds"].agg(["mean", "std"])
+        rows = rows_at(frame, track, budget)
+        return rows[rows["replicate"] == rep].groupby("reducer")["ds"].agg(["mean", "std"])
 
     here, there = stats(df, replicate), stats(other, 0)
     out = pd.merge(here, there, left_index=True, right_index=True, suffixes=("_here", "_other"))
@@ -89,7 +95,7 @@ def main() -> None:
     print(spread.pivot(index="reducer", columns="replicate", values="std").round(2).to_string())
     if args.versus:
         other = load_frame(args.versus / "results.csv")
-        table = versus(df, other, args.track, args.replicate)
+        table = versus(df, other, args.track, args.replicate, args.budget)
         print(f"\nreplicate {args.replicate} here vs {args.versus} (replicate 0), DS on {args.track}:")
         print(table.round(2).to_string())
         print(f"{int(table['within_larger_std'].sum())} of {len(table)} differences within the larger "

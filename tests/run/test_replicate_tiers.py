@@ -13,10 +13,12 @@ def tiers(load_script):
 
 
 def write_run(directory, ds: dict[str, list[list[float]]]) -> None:
-    """results.csv with ds[reducer][replicate][run] on `long`; "all" is the 600-token reference."""
+    """results.csv with ds[reducer][replicate][run] on `long`; "all" is the 600-token reference; a key
+    "random@60" is random at budget 60."""
     rows = []
-    for reducer, reps in ds.items():
-        budget = 600 if reducer == "all" else 120
+    for key, reps in ds.items():
+        reducer, _, at = key.partition("@")
+        budget = 600 if reducer == "all" else int(at or 120)
         for s, runs in enumerate(reps):
             for r, value in enumerate(runs):
                 rows.append(make_row({
@@ -58,9 +60,11 @@ def test_run_std_counts_every_reducer_and_replicate(tiers, tmp_path):
 
 def test_versus_compares_one_replicate_with_another_runs_first(tiers, tmp_path):
     write_run(tmp_path / "run", RUN)
-    write_run(tmp_path / "other", {"all": [[50, 52, 54]], "random": [[40, 40, 40]]})
+    # the other run is a budget sweep: its random @ 60 must not enter the comparison at 120
+    write_run(tmp_path / "other", {"all": [[50, 52, 54]], "random": [[40, 40, 40]], "random@60": [[0, 0, 0]]})
     table = tiers.versus(load_frame(tmp_path / "run" / "results.csv"),
                          load_frame(tmp_path / "other" / "results.csv"), "long", 0)
     assert list(table.index) == ["all", "random"]  # only the reducers both drove
     assert table.loc["all", "difference"] == pytest.approx(10.0)
+    assert table.loc["random", "mean_other"] == pytest.approx(40.0)
     assert not table.loc["all", "within_larger_std"] and table.loc["random", "within_larger_std"]
